@@ -1,0 +1,42 @@
+"""Add-on preferences: device, CPU threads, folder of extra weights, default N."""
+from __future__ import annotations
+
+import bpy
+
+
+def addon_package() -> str:
+    # Installed as bl_ext.<repo>.diverse_parts; in tests as plain diverse_parts.
+    return __package__.rsplit(".", 1)[0]
+
+
+class DP_AddonPreferences(bpy.types.AddonPreferences):
+    bl_idname = addon_package()
+
+    device: bpy.props.EnumProperty(  # type: ignore[valid-type]
+        name="Device",
+        items=[("CPU", "CPU", "Run the models on the CPU"),
+               ("CUDA", "CUDA", "Run the models on an NVIDIA GPU when one is available")],
+        default="CPU",
+    )
+    threads: bpy.props.IntProperty(  # type: ignore[valid-type]
+        name="CPU Threads", description="Threads for inference (0 = all cores)",
+        default=0, min=0, max=256,
+    )
+    weights_dir: bpy.props.StringProperty(  # type: ignore[valid-type]
+        name="Extra Weights Folder",
+        description="Folder with user-trained weights (empty: the extension's user directory)",
+        subtype="DIR_PATH", default="",
+    )
+    default_n: bpy.props.IntProperty(  # type: ignore[valid-type]
+        name="Default Suggestions", default=4, min=1, max=16,
+    )
+
+    def draw(self, context: bpy.types.Context) -> None:
+        layout = self.layout
+        layout.prop(self, "device")
+        layout.prop(self, "threads")
+        layout.prop(self, "weights_dir")
+        layout.prop(self, "default_n")
+
+
+classes = (DP_AddonPreferences,)

@@ -1,0 +1,1 @@
+"""Learned models of the method, as plain torch.nn.Modules with dataclass configs."""

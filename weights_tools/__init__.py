@@ -1,0 +1,1 @@
+"""Weights tools: datasets, training, evaluation and weight export (uses the engine)."""
