@@ -1,0 +1,60 @@
+"""Command line: `python -m diverse_parts bench|demo|generate|reroll ...`."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _bench(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="python -m diverse_parts bench",
+                                     description="Engine benchmarks: medians of repeated runs.")
+    parser.add_argument("--voxelizer", action="store_true",
+                        help="only the voxelizer (50,000 triangles to 64^3)")
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    import torch
+
+    from .engine.benchmark import bench_voxelizer
+
+    vox = bench_voxelizer(repeats=args.repeats)
+    result = {"threads": torch.get_num_threads(), "voxelizer": vox}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"voxelize {vox['triangles']} triangles -> {vox['resolution']}^3: "
+              f"{vox['median_s'] * 1000:.1f} ms median of {vox['repeats']} "
+              f"({result['threads']} threads)")
+    return 0
+
+
+def _demo(argv: list[str]) -> int:
+    from pathlib import Path
+
+    weights = Path(__file__).resolve().parent / "weights"
+    missing = [c for c in ("chair", "airplane", "guitar")
+               if not (weights / c / "manifest.json").is_file()]
+    if missing:
+        print("demo: no shipped weights for " + ", ".join(missing) + f" under {weights}; "
+              "train and export them first (python -m weights_tools train ... / export ...)",
+              file=sys.stderr)
+        return 1
+    from .demo import main as demo_main
+
+    return demo_main(argv)
+
+
+COMMANDS = {"bench": _bench, "demo": _demo}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        print(f"usage: python -m diverse_parts {{{','.join(COMMANDS)}}} ...", file=sys.stderr)
+        return 2
+    return COMMANDS[argv[0]](argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
