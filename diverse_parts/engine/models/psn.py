@@ -1,0 +1,118 @@
+"""Part suggestion networks (PSNs): conditional generators over the 128-d part latent.
+
+Common interface, shared by every kind ("mdn", "cgan", "cimle", "cddpm"):
+
+- ``loss(y [B, C], z [B, D]) -> dict[str, Tensor]`` with key ``"loss"`` (the quantity an optimiser
+  minimises; the cGAN also reports its generator/discriminator parts and trains through
+  ``train_step``).
+- ``sample(y [B, C], n, generator) -> [B, n, D]``: n suggestions per condition, batched over all
+  ``B * n`` (no Python loop over suggestions), deterministic for a given ``torch.Generator``.
+- ``set_condition_stats(y)``: the condition is standardised with a per-dimension mean/std kept as
+  buffers, so training and sampling normalise identically and the statistics ship with the
+  weights (the published cDDPM normalised at training only).
+
+``y`` is the PCN encoder's code of the assembly volume and ``z`` the code of the complementing
+part; both are sigmoid outputs in (0, 1).
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, fields
+from typing import Any
+
+import torch
+from torch import nn
+
+from .config import ConfigBase
+
+KINDS: tuple[str, ...] = ("mdn", "cgan", "cimle", "cddpm")
+
+# kind -> (module, config class, model class); modules are imported lazily so psn.py has no
+# import cycle with the per-kind modules (which import PSNBase from here).
+_REGISTRY: dict[str, tuple[str, str, str]] = {
+    "mdn": ("psn_mdn", "MDNConfig", "MDN"),
+    "cgan": ("psn_cgan", "CGANConfig", "CGAN"),
+    "cimle": ("psn_cimle", "CIMLEConfig", "CIMLE"),
+    "cddpm": ("psn_cddpm", "CDDPMConfig", "CDDPM"),
+}
+
+
+@dataclass
+class PSNConfig(ConfigBase):
+    """Fields every PSN config has (the per-kind configs extend it)."""
+
+    latent_dim: int = 128   # D: part latent
+    cond_dim: int = 128     # C: assembly code
+    lr: float = 1e-4
+    epochs: int = 300       # training epochs over the pair set at epochs_scale = 1
+    batch_size: int = 128
+    weight_decay: float = 0.0
+
+
+class PSNBase(nn.Module):
+    """Condition normalisation shared by all PSNs."""
+
+    kind: str = ""
+
+    def __init__(self, config: PSNConfig):
+        super().__init__()
+        self.config = config
+        self.register_buffer("y_mean", torch.zeros(config.cond_dim))
+        self.register_buffer("y_std", torch.ones(config.cond_dim))
+
+    @torch.no_grad()
+    def set_condition_stats(self, y: torch.Tensor) -> None:
+        """Per-dimension mean/std of the training conditions (floored: sigmoid codes can have
+        near-constant dimensions, which must not be blown up)."""
+        self.y_mean.copy_(y.mean(0))
+        self.y_std.copy_(y.std(0).clamp_min(1e-2))
+
+    def norm_y(self, y: torch.Tensor) -> torch.Tensor:
+        return (y - self.y_mean) / self.y_std
+
+    def loss(self, y: torch.Tensor, z: torch.Tensor) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def sample(self, y: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        raise NotImplementedError
+
+
+def mlp(sizes: list[int], act: type[nn.Module] = nn.LeakyReLU, final_act: nn.Module | None = None) -> nn.Sequential:
+    """len(sizes) - 1 linear layers with activations between them."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(act(0.2) if act is nn.LeakyReLU else act())
+    if final_act is not None:
+        layers.append(final_act)
+    return nn.Sequential(*layers)
+
+
+def config_class(kind: str) -> type:
+    mod, cfg, _ = _REGISTRY[kind]
+    return getattr(importlib.import_module(f".{mod}", __package__), cfg)
+
+
+def make_config(kind: str, **overrides: Any) -> PSNConfig:
+    """Default config of a kind, with overrides (unknown keys are an error)."""
+    cls = config_class(kind)
+    names = {f.name for f in fields(cls)}
+    bad = set(overrides) - names
+    if bad:
+        raise TypeError(f"{kind}: unknown config fields {sorted(bad)}")
+    return cls(**overrides)
+
+
+def make_psn(kind: str, config: PSNConfig | dict | None = None) -> PSNBase:
+    """Build a PSN of ``kind`` from its config (a config object, a dict of fields, or None for
+    defaults)."""
+    if kind not in _REGISTRY:
+        raise KeyError(f"unknown PSN kind {kind!r}; known: {KINDS}")
+    mod, _, model = _REGISTRY[kind]
+    if config is None:
+        config = make_config(kind)
+    elif isinstance(config, dict):
+        config = config_class(kind).from_dict(config)  # tolerant of extra keys (older files)
+    cls = getattr(importlib.import_module(f".{mod}", __package__), model)
+    return cls(config)

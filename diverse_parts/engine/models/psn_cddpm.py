@@ -1,0 +1,160 @@
+"""Conditional DDPM PSN: a small time-conditioned residual-MLP denoiser over the part latent.
+
+- Data space: latents are sigmoid outputs in (0, 1); diffusion runs on x = 2 z - 1 in [-1, 1]
+  (the range the cosine schedule assumes) and samples map back with z = (x + 1) / 2, clipped.
+- Training: cosine schedule with T = 1000 steps, v-objective (stable at both ends of the
+  schedule), the condition standardised by the buffers of PSNBase (identical at sampling).
+- An EMA copy of the denoiser is kept as a submodule, so it is saved with the weights, and it
+  is what ``sample`` uses.
+- Sampling: deterministic DDIM (eta = 0) over ``sample_steps`` evenly spaced steps, batched over
+  all B * n suggestions; the only randomness is the initial noise, drawn from ``generator``.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .psn import PSNBase, PSNConfig
+
+
+@dataclass
+class CDDPMConfig(PSNConfig):
+    hidden: int = 384
+    blocks: int = 3
+    emb_dim: int = 256     # width of the time + condition embedding feeding FiLM
+    time_dim: int = 128
+    timesteps: int = 1000
+    sample_steps: int = 40
+    ema_decay: float = 0.999
+    cond_dropout: float = 0.0  # >0 would enable classifier-free guidance; unused by default
+    lr: float = 5e-4
+    epochs: int = 1500
+    batch_size: int = 256
+
+
+def cosine_alpha_bar(timesteps: int, s: float = 0.008) -> torch.Tensor:
+    """alpha_bar(t) for t = 0..T (Nichol & Dhariwal), index t = step t; clipped away from 0."""
+    t = torch.arange(timesteps + 1, dtype=torch.float64) / timesteps
+    f = torch.cos((t + s) / (1 + s) * math.pi / 2) ** 2
+    ab = f / f[0]
+    # clip the per-step beta at 0.999 as in the reference schedule
+    betas = (1 - ab[1:] / ab[:-1]).clamp(max=0.999)
+    ab = torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(1 - betas, 0)])
+    return ab.float()
+
+
+def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding of (continuous) step indices t [B] -> [B, dim]."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    a = t.float()[:, None] * freqs[None]
+    return torch.cat([a.sin(), a.cos()], -1)
+
+
+class ResBlock(nn.Module):
+    def __init__(self, width: int, emb: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(width)
+        self.fc1 = nn.Linear(width, width)
+        self.film = nn.Linear(emb, 2 * width)  # scale/shift from time + condition
+        self.fc2 = nn.Linear(width, width)
+        self.act = nn.SiLU()
+
+    def forward(self, h: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        scale, shift = self.film(e).chunk(2, -1)
+        x = self.act(self.fc1(self.norm(h)))
+        x = x * (1 + scale) + shift
+        return h + self.fc2(self.act(x))
+
+
+class Denoiser(nn.Module):
+    """v-prediction from (x_t, t, y_normalised)."""
+
+    def __init__(self, c: CDDPMConfig):
+        super().__init__()
+        self.time_dim = c.time_dim
+        emb = c.emb_dim
+        self.t_mlp = nn.Sequential(nn.Linear(c.time_dim, emb), nn.SiLU(), nn.Linear(emb, emb))
+        self.y_mlp = nn.Sequential(nn.Linear(c.cond_dim, emb), nn.SiLU(), nn.Linear(emb, emb))
+        self.inp = nn.Linear(c.latent_dim + c.cond_dim, c.hidden)  # y concatenated to x_t too
+        self.blocks = nn.ModuleList([ResBlock(c.hidden, emb) for _ in range(c.blocks)])
+        self.out = nn.Sequential(nn.LayerNorm(c.hidden), nn.SiLU(), nn.Linear(c.hidden, c.latent_dim))
+        nn.init.zeros_(self.out[-1].weight)
+        nn.init.zeros_(self.out[-1].bias)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, yn: torch.Tensor) -> torch.Tensor:
+        e = nn.functional.silu(self.t_mlp(timestep_embedding(t, self.time_dim)) + self.y_mlp(yn))
+        h = self.inp(torch.cat([x, yn], -1))
+        for blk in self.blocks:
+            h = blk(h, e)
+        return self.out(h)
+
+
+class CDDPM(PSNBase):
+    kind = "cddpm"
+
+    def __init__(self, config: CDDPMConfig):
+        super().__init__(config)
+        self.denoiser = Denoiser(config)
+        self.ema = copy.deepcopy(self.denoiser)
+        for p in self.ema.parameters():
+            p.requires_grad_(False)
+        self.register_buffer("alpha_bar", cosine_alpha_bar(config.timesteps))
+        self.register_buffer("ema_steps", torch.zeros((), dtype=torch.long))
+
+    def trainable_parameters(self):
+        return self.denoiser.parameters()
+
+    @torch.no_grad()
+    def update_ema(self) -> None:
+        # warm-up: early on the EMA follows the weights closely, later it averages ~1/(1-decay)
+        n = int(self.ema_steps) + 1
+        d = min(self.config.ema_decay, (1 + n) / (10 + n))
+        for pe, p in zip(self.ema.parameters(), self.denoiser.parameters()):
+            pe.lerp_(p, 1 - d)
+        self.ema_steps += 1
+
+    def loss(self, y: torch.Tensor, z: torch.Tensor, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        c = self.config
+        b = y.shape[0]
+        x0 = 2 * z - 1
+        t = torch.randint(1, c.timesteps + 1, (b,), generator=generator, device=y.device)
+        eps = torch.randn(x0.shape, generator=generator, device=y.device)
+        ab = self.alpha_bar[t][:, None]
+        a, s = ab.sqrt(), (1 - ab).sqrt()
+        xt = a * x0 + s * eps
+        v = a * eps - s * x0
+        yn = self.norm_y(y)
+        if c.cond_dropout > 0 and self.training:
+            keep = (torch.rand(b, 1, generator=generator, device=y.device) >= c.cond_dropout).float()
+            yn = yn * keep
+        mse = ((self.denoiser(xt, t, yn) - v) ** 2).mean()
+        return {"loss": mse}
+
+    @torch.no_grad()
+    def sample(self, y: torch.Tensor, n: int, generator: torch.Generator | None = None,
+               steps: int | None = None, use_ema: bool = True) -> torch.Tensor:
+        c = self.config
+        net = self.ema if use_ema else self.denoiser
+        b = y.shape[0]
+        yn = self.norm_y(y).repeat_interleave(n, 0)  # all B * n suggestions in one batch
+        x = torch.randn(b * n, c.latent_dim, generator=generator, device=y.device)
+        steps = steps or c.sample_steps
+        ts = torch.linspace(c.timesteps, 0, steps + 1, device=y.device).round().long()
+        for i in range(steps):
+            t, t_next = ts[i], ts[i + 1]
+            ab, ab_next = self.alpha_bar[t], self.alpha_bar[t_next]
+            v = net(x, t.expand(b * n), yn)
+            x0 = (ab.sqrt() * x - (1 - ab).sqrt() * v).clamp(-1, 1)
+            eps = ((1 - ab).sqrt() * x + ab.sqrt() * v)
+            if t_next == 0:
+                x = x0
+            else:
+                # re-derive eps from the clipped x0 so the trajectory stays consistent
+                eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt().clamp_min(1e-8)
+                x = ab_next.sqrt() * x0 + (1 - ab_next).sqrt() * eps
+        return ((x + 1) / 2).clamp(0, 1).view(b, n, c.latent_dim)
