@@ -1,0 +1,69 @@
+"""The one implementation of part <-> shape placement (see docs/CONVENTIONS.md).
+
+Placement of a part: ``x_shape = s * q_part + t`` with a uniform scale ``s`` in (0, 1] and a
+translation ``t`` (bounding-box centre, shape-frame units). Both frames span [-0.5, 0.5]^3 and
+their grids are cell-centred, which is exactly ``grid_sample(align_corners=False)``'s convention,
+so identity placement (s=1, t=0) at equal resolution is exact identity resampling.
+
+Volumes are tensors ``(N, C, X, Y, Z)``; grid_sample coordinates are ordered ``(z, y, x)`` and a
+frame point ``p`` has grid coordinate ``2 p``.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+Tensor = torch.Tensor
+
+
+def placement_theta(s: Tensor, t: Tensor) -> Tensor:
+    """Affine ``theta [B, 3, 4]`` for ``affine_grid`` that resamples a part grid into the shape grid.
+
+    For an output (shape-grid) coordinate ``g = 2 x`` the input (part-grid) coordinate is
+    ``2 q = 2 (x - t) / s = g / s - 2 t / s``. Rows follow grid_sample's (z, y, x) order, hence
+    the reversed translation components.
+    """
+    s = s.reshape(-1)
+    t = t.reshape(-1, 3)
+    inv = 1.0 / s
+    theta = torch.zeros(s.shape[0], 3, 4, dtype=s.dtype, device=s.device)
+    theta[:, 0, 0] = inv
+    theta[:, 1, 1] = inv
+    theta[:, 2, 2] = inv
+    theta[:, 0, 3] = -2.0 * t[:, 2] * inv
+    theta[:, 1, 3] = -2.0 * t[:, 1] * inv
+    theta[:, 2, 3] = -2.0 * t[:, 0] * inv
+    return theta
+
+
+def place_volume(part_vol: Tensor, s: Tensor, t: Tensor, out_res: int | None = None,
+                 mode: str = "bilinear") -> Tensor:
+    """Resample part-frame volumes ``[B, C, R, R, R]`` into shape-frame volumes ``[B, C, o, o, o]``.
+
+    Differentiable in the volume and in ``s [B]``, ``t [B, 3]`` (trilinear resampling; outside the
+    part box the volume is zero).
+    """
+    b, c = part_vol.shape[:2]
+    res = out_res if out_res is not None else part_vol.shape[-1]
+    theta = placement_theta(s.to(part_vol.dtype), t.to(part_vol.dtype))
+    grid = F.affine_grid(theta, [b, c, res, res, res], align_corners=False)
+    return F.grid_sample(part_vol, grid, mode=mode, padding_mode="zeros", align_corners=False)
+
+
+def place_points(q: Tensor, s: Tensor, t: Tensor) -> Tensor:
+    """Part-frame points ``q [B, M, 3]`` (x, y, z) -> shape frame: ``s q + t``."""
+    return q * s.reshape(-1, 1, 1) + t.reshape(-1, 1, 3)
+
+
+def unplace_points(x: Tensor, s: Tensor, t: Tensor) -> Tensor:
+    """Shape-frame points ``x [B, M, 3]`` -> part frame: ``(x - t) / s``."""
+    return (x - t.reshape(-1, 1, 3)) / s.reshape(-1, 1, 1)
+
+
+def grid_centres(res: int, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu"
+                 ) -> Tensor:
+    """Voxel centres ``[res^3, 3]`` (x, y, z) of a grid over [-0.5, 0.5]^3, in ``grid[x, y, z]``
+    flattening order (C order), so ``occ.reshape(-1)`` lines up with them."""
+    c = (torch.arange(res, dtype=dtype, device=device) + 0.5) / res - 0.5
+    gx, gy, gz = torch.meshgrid(c, c, c, indexing="ij")
+    return torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)

@@ -1,0 +1,88 @@
+"""Hyper-parameters of every model as dataclasses, saved as JSON beside the weights.
+
+``to_dict()`` gives plain JSON types; ``from_dict()`` ignores unknown keys (so older files load
+after a field is added) and turns lists back into tuples.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+T = TypeVar("T", bound="ConfigBase")
+
+
+@dataclass
+class ConfigBase:
+    def to_dict(self) -> dict[str, Any]:
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    @classmethod
+    def from_dict(cls: type[T], d: dict[str, Any]) -> T:
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        kw = {}
+        for k, v in d.items():
+            if k in names:
+                kw[k] = tuple(v) if isinstance(v, list) else v
+        return cls(**kw)
+
+
+@dataclass
+class AutoencoderConfig(ConfigBase):
+    """Volumetric part autoencoder at ``res``^3 (4 stride-2 convs: 32 -> 2)."""
+    res: int = 32
+    channels: tuple = (16, 32, 64, 128)
+    latent_dim: int = 128
+    leaky: float = 0.2
+
+
+@dataclass
+class LocalizerConfig(ConfigBase):
+    """Localisation network (4 convs + FC) -> scale s in (0,1), translation t in [-0.5,0.5]^3.
+
+    ``assembly_aware``: also feed the assembly code y (latent_dim) after the conv features.
+    """
+    res: int = 32
+    channels: tuple = (16, 32, 64, 128)
+    hidden: tuple = (256, 128, 64)
+    latent_dim: int = 128
+    assembly_aware: bool = False
+    leaky: float = 0.2
+
+
+@dataclass
+class ImplicitConfig(ConfigBase):
+    """IM-NET style decoder; (xyz, z) re-concatenated at every hidden layer."""
+    latent_dim: int = 128
+    hidden: tuple = (256, 256, 128)
+    leaky: float = 0.02
+
+
+@dataclass
+class PCNTrainConfig(ConfigBase):
+    epochs: int = 40
+    batch_size: int = 32
+    lr_ae: float = 1e-3
+    lr_loc: float = 1e-3
+    # first fraction of epochs: the localiser sees the GT part volume (teacher forcing)
+    teacher_forcing_frac: float = 0.3
+    # last fraction: AE frozen, only the localisers train (the paper's "STN only" phase)
+    loc_only_frac: float = 0.2
+    recon_loss: str = "bce"  # or "mse"
+    weight_decay: float = 0.0
+
+
+@dataclass
+class DecoderTrainConfig(ConfigBase):
+    epochs: int = 60
+    batch_size: int = 32
+    points_per_part: int = 2048
+    lr: float = 1e-3
+    # coarse-to-fine schedule: fractions of epochs spent on 16^3, then 32^3 grid points; the rest
+    # on dataset near-surface/uniform samples mixed with 64^3 voxel centres
+    frac_16: float = 0.1
+    frac_32: float = 0.25

@@ -1,0 +1,50 @@
+"""Implicit part decoder (IM-NET style), narrow enough for CPU inference.
+
+Each hidden layer sees ``[h, xyz, z]``. Its weight is split into the blocks acting on h, xyz and
+z; the z block (plus bias) is evaluated once per part (``latent_terms``), so decoding M points of
+one part costs only the h/xyz matmuls — the engine's coarse-to-fine meshing relies on this.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import ImplicitConfig
+
+Tensor = torch.Tensor
+
+
+class ImplicitDecoder(nn.Module):
+    """``forward(points [B, M, 3] (part frame, [-0.5,0.5]^3), z [B, latent]) -> logits [B, M]``."""
+
+    def __init__(self, cfg: ImplicitConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or ImplicitConfig()
+        self.layers = nn.ModuleList()
+        prev = 0
+        for w in cfg.hidden:
+            self.layers.append(nn.Linear(prev + 3 + cfg.latent_dim, w))
+            prev = w
+        self.out = nn.Linear(prev, 1)
+
+    def latent_terms(self, z: Tensor) -> list[Tensor]:
+        """Per layer ``z @ W_z^T + b``: ``[B, width]`` each, computed once per part."""
+        d = self.cfg.latent_dim
+        return [F.linear(z, lin.weight[:, -d:], lin.bias) for lin in self.layers]
+
+    def forward_terms(self, points: Tensor, terms: list[Tensor]) -> Tensor:
+        """Decode ``points [B, M, 3]`` given ``latent_terms(z)``; returns logits ``[B, M]``."""
+        d = self.cfg.latent_dim
+        h = None
+        for lin, zt in zip(self.layers, terms):
+            w = lin.weight
+            nh = w.shape[1] - 3 - d
+            pre = F.linear(points, w[:, nh:nh + 3]) + zt[:, None, :]
+            if h is not None:
+                pre = pre + F.linear(h, w[:, :nh])
+            h = F.leaky_relu(pre, self.cfg.leaky)
+        return self.out(h)[..., 0]
+
+    def forward(self, points: Tensor, z: Tensor) -> Tensor:
+        return self.forward_terms(points, self.latent_terms(z))
