@@ -1,0 +1,70 @@
+"""Coarse-to-fine surface extraction from an implicit field.
+
+Dense evaluation of a 64^3 (or 128^3) grid is the method's slowest step on a CPU. The field is
+evaluated on a coarse grid first; each finer level evaluates only the cells within a band
+around the coarse surface and fills the rest from the coarse values, which are far from the
+iso-level there. The result is meshed by marching cubes over the whole fine grid, so the mesh is
+closed even where the part touches the box.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from scipy import ndimage
+
+from .meshing import grid_to_mesh
+from .voxelize import voxel_centers
+
+FieldFn = Callable[[np.ndarray], np.ndarray]  # points [M, 3] -> occupancy probability [M]
+
+_BOX_LO, _BOX_HI = (-0.5,) * 3, (0.5,) * 3
+
+
+def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 32,
+                            level: float = 0.5, band: int = 1) -> tuple[np.ndarray, dict]:
+    """Field values on a ``resolution``^3 grid over the part box [-0.5, 0.5]^3.
+
+    Returns (values float32 [R, R, R], stats) where stats counts the points evaluated.
+    ``resolution`` must be ``coarse`` times a power of two.
+    """
+    if resolution < coarse or resolution % coarse or (resolution // coarse) & (
+            resolution // coarse - 1):
+        raise ValueError(f"resolution {resolution} must be {coarse} times a power of two")
+    values = field(voxel_centers(coarse, _BOX_LO, _BOX_HI).reshape(-1, 3)).reshape(
+        (coarse,) * 3).astype(np.float32)
+    evaluated = values.size
+    res = coarse
+    while res < resolution:
+        inside = values > level
+        # Cells on either side of the surface, grown by `band` cells: only there can the
+        # finer surface differ from the coarse one.
+        near = ndimage.binary_dilation(inside, iterations=band) & ~ndimage.binary_erosion(
+            inside, iterations=band, border_value=0)
+        # Structures thinner than a coarse cell may fall between coarse centres; they still
+        # raise the field there, so uncertain cells are refined too.
+        near |= values > 0.5 * level
+        near = ndimage.binary_dilation(near, iterations=1)
+        res *= 2
+        fine = values.repeat(2, 0).repeat(2, 1).repeat(2, 2)
+        fine_near = near.repeat(2, 0).repeat(2, 1).repeat(2, 2)
+        idx = np.flatnonzero(fine_near)
+        if idx.size:
+            pts = _centers_at(idx, res)
+            fine.reshape(-1)[idx] = field(pts)
+        evaluated += idx.size
+        values = fine
+    return values, {"points_evaluated": int(evaluated), "dense_points": resolution ** 3}
+
+
+def _centers_at(flat_idx: np.ndarray, res: int) -> np.ndarray:
+    i, j, k = np.unravel_index(flat_idx, (res,) * 3)
+    return (np.stack([i, j, k], axis=1).astype(np.float32) + 0.5) / res - 0.5
+
+
+def extract_part_mesh(field: FieldFn, resolution: int = 64, coarse: int = 32,
+                      level: float = 0.5) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Closed mesh (verts in the part frame, faces) of ``field > level``, coarse to fine."""
+    values, stats = evaluate_coarse_to_fine(field, resolution, coarse, level)
+    verts, faces = grid_to_mesh(values, _BOX_LO, _BOX_HI, level=level)
+    return verts, faces, stats
