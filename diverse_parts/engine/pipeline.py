@@ -1,0 +1,318 @@
+"""Algorithm 1 of the paper, top-down: one suggestion round for a partial assembly.
+
+    1. frame      map the artist's world coordinates into the model's shape frame
+    2. voxelize   the assembly (union of its parts) on the shape grid
+    3. encode     the assembly volume with the part encoder: the condition y
+    4. sample     candidate part latents z_1..z_m from the part suggestion network (m >= n)
+    5. name       each candidate with the label classifier (optional requested label)
+    6. place      decode each z to a volume; the localiser predicts (s, t) from it and y
+    7. select     drop duplicates / heavy overlaps / floating parts; keep the n most diverse
+    8. mesh       the implicit decoder's field, coarse to fine, marching cubes, in the part frame
+    9. return     vertices moved by (s, t) into the shape frame, then back to world coordinates
+
+Everything here is numpy/torch; ``session.Session`` owns the models and calls these steps.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from . import frames
+from .assembly import Assembly, AssemblyError, Frame, PartMesh
+from .extract import extract_part_mesh
+from .models.pcn import prepare_volume
+from .selection import FilterConfig, FilterStats, placement_scores, select_diverse
+from .voxelize import NoVolumeError, VoxelizeError, gather_triangles, voxelize_triangles
+
+GRID = 64          # shape/part grids handed to the encoder (pooled to the conv resolution)
+MAX_N = 64
+SHAPE_BOX = ((-0.5,) * 3, (0.5,) * 3)
+
+
+@dataclass
+class Models:
+    """The trained networks of one category (see session.load_models)."""
+
+    autoencoder: torch.nn.Module
+    localizer: torch.nn.Module            # assembly-aware or geometry-only, whichever ships
+    localizer_geometry: torch.nn.Module   # geometry only: places a first part with no context
+    decoder: torch.nn.Module
+    classifier: torch.nn.Module
+    psns: dict[str, torch.nn.Module]
+    labels: tuple[str, ...]
+    assembly_aware: bool
+
+
+@dataclass
+class Suggestion:
+    verts: np.ndarray          # world coordinates
+    faces: np.ndarray
+    label: str
+    label_prob: float
+    latent: np.ndarray         # [128]
+    scale: float               # s in the shape frame
+    translation: np.ndarray    # t in the shape frame
+    scores: dict = field(default_factory=dict)
+
+    def as_part(self) -> PartMesh:
+        return PartMesh(self.verts, self.faces, self.label)
+
+
+@dataclass
+class Round:
+    """One round of suggestions, with what a reroll of it needs."""
+
+    suggestions: list[Suggestion]
+    cond: "Condition"
+    model: str
+    seed: int
+    filter_stats: dict
+    timings: dict
+    label: str | None = None
+    resolution: int = 64
+    rerolls: int = 0
+    excluded: list[np.ndarray] = field(default_factory=list)  # latents never to return
+
+    @property
+    def frame(self) -> Frame:
+        return self.cond.frame
+
+
+Progress = Callable[[float, str], None]  # (fraction done, stage) ; may raise to cancel
+
+
+def _no_progress(fraction: float, stage: str) -> None:
+    return None
+
+
+# ---- 1. frame ------------------------------------------------------------------------------
+
+def part_triangles(parts: list[PartMesh]) -> np.ndarray:
+    try:
+        return gather_triangles([(p.verts, p.faces) for p in parts])
+    except VoxelizeError as exc:
+        raise AssemblyError(f"the assembly cannot be used: {exc}") from exc
+
+
+def normalised_part_grid(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """A part's own grid (bbox centred, longest side 1) and its world centre and size."""
+    lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
+    size = float((hi - lo).max())
+    if size <= 0:
+        raise AssemblyError("a part has no extent")
+    centre = (lo + hi) / 2
+    try:
+        grid = voxelize_triangles((tris - centre) / size, GRID, *SHAPE_BOX)
+    except NoVolumeError as exc:
+        raise AssemblyError("a part encloses no volume (is it flat or open everywhere?)"
+                            ) from exc
+    return grid, centre, size
+
+
+@torch.no_grad()
+def estimate_frame(models: Models, assembly: Assembly) -> Frame:
+    """Place the largest part where the geometry-only localiser says such a part sits."""
+    sizes = [float(np.ptp(p.verts, axis=0).max()) if len(p.verts) else 0.0
+             for p in assembly.parts]
+    anchor = assembly.parts[int(np.argmax(sizes))]
+    grid, centre, size = normalised_part_grid(part_triangles([anchor]))
+    vol = prepare_volume(grid)
+    recon = torch.sigmoid(models.autoencoder.decode(models.autoencoder.encode(vol)))
+    s, t = models.localizer_geometry(recon)
+    s_val, t_val = float(s[0]), t[0].double().numpy()
+    scale = s_val / size  # world units -> shape units
+    frame = Frame(tuple(centre - t_val / scale), scale)
+    # The whole assembly must fit the shape box; shrink the frame about its centre if not.
+    pts = frame.to_model(np.concatenate([p.verts for p in assembly.parts]))
+    extent = float(np.abs(pts).max())
+    if extent > 0.5:
+        frame = Frame(frame.origin, frame.scale * 0.5 / extent)
+    return frame
+
+
+# ---- 2-3. voxelize and encode ----------------------------------------------------------------
+
+def assembly_grid(assembly: Assembly, frame: Frame) -> np.ndarray:
+    tris = part_triangles(assembly.parts)
+    tris = frame.to_model(tris.reshape(-1, 3)).reshape(tris.shape)
+    try:
+        return voxelize_triangles(tris, GRID, *SHAPE_BOX)
+    except NoVolumeError as exc:
+        raise AssemblyError("the assembly encloses no volume at the model's resolution") from exc
+
+
+@torch.no_grad()
+def encode(models: Models, grid: np.ndarray) -> torch.Tensor:
+    return models.autoencoder.encode(prepare_volume(grid))
+
+
+# ---- 4-7. sample, name, place, select --------------------------------------------------------
+
+@torch.no_grad()
+def sample_candidates(models: Models, model: str, y: torch.Tensor, m: int,
+                      generator: torch.Generator) -> torch.Tensor:
+    if model not in models.psns:
+        raise AssemblyError(f"unknown suggestion model {model!r}; available: "
+                            f"{', '.join(sorted(models.psns))}")
+    return models.psns[model].sample(y, m, generator)[0].clamp(0.0, 1.0)
+
+
+@torch.no_grad()
+def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor
+                   ) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Labels, label probabilities, (s, t) and placed volumes of candidate latents."""
+    probs = torch.softmax(models.classifier(z), dim=1)
+    vol = torch.sigmoid(models.autoencoder.decode(z))
+    yy = y.expand(len(z), -1)
+    s, t = (models.localizer(vol, yy) if models.assembly_aware else models.localizer(vol))
+    placed = frames.place_volume(vol, s, t)
+    return probs.argmax(1).numpy(), probs.max(1).values.numpy(), s, t, placed
+
+
+# ---- 8-9. mesh and return --------------------------------------------------------------------
+
+@torch.no_grad()
+def mesh_latent(models: Models, z: torch.Tensor, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    terms = models.decoder.latent_terms(z[None])
+
+    def field(points: np.ndarray) -> np.ndarray:
+        pts = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32))[None]
+        return torch.sigmoid(models.decoder.forward_terms(pts, terms))[0].numpy()
+
+    verts, faces, _ = extract_part_mesh(field, resolution=resolution)
+    return verts, faces
+
+
+def to_world(verts_part: np.ndarray, s: float, t: np.ndarray, frame: Frame) -> np.ndarray:
+    return frame.to_world(verts_part * s + t)
+
+
+# ---- the round ------------------------------------------------------------------------------
+
+def validate_n(n: int) -> None:
+    if not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_N:
+        raise AssemblyError(f"the number of suggestions must be between 1 and {MAX_N}, got {n!r}")
+
+
+@dataclass
+class Condition:
+    """Steps 1-3: what every suggestion for one assembly is conditioned on."""
+
+    frame: Frame
+    grid: np.ndarray            # bool [64,64,64] assembly in the shape frame
+    y: torch.Tensor             # [1, 128]
+    present_labels: set[str]    # labels the classifier gives the assembly's own parts
+    timings: dict = field(default_factory=dict)
+
+
+def condition_on(models: Models, assembly: Assembly) -> Condition:
+    if not assembly.parts:
+        raise AssemblyError("the assembly is empty: select at least one mesh part")
+    t0 = time.perf_counter()
+    frame = assembly.frame or estimate_frame(models, assembly)                       # 1
+    t1 = time.perf_counter()
+    grid = assembly_grid(assembly, frame)                                             # 2
+    t2 = time.perf_counter()
+    y = encode(models, grid)                                                          # 3
+    present = classify_parts(models, assembly)
+    t3 = time.perf_counter()
+    return Condition(frame, grid, y, present,
+                     {"frame": t1 - t0, "voxelize": t2 - t1, "encode": t3 - t2})
+
+
+@torch.no_grad()
+def classify_parts(models: Models, assembly: Assembly) -> set[str]:
+    """Labels of the assembly's parts (their own, else the classifier's), to avoid repeats."""
+    labels = set()
+    for part in assembly.parts:
+        if part.label in models.labels:
+            labels.add(part.label)
+            continue
+        try:
+            grid, _, _ = normalised_part_grid(part_triangles([part]))
+        except AssemblyError:
+            continue
+        z = models.autoencoder.encode(prepare_volume(grid))
+        labels.add(models.labels[int(models.classifier(z).argmax(1))])
+    return labels
+
+
+def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
+            label: str | None = None, resolution: int = 64,
+            filters: FilterConfig | None = None, oversample: int = 4,
+            existing: list[np.ndarray] | None = None, exclude: list[np.ndarray] | None = None,
+            progress: Progress = _no_progress) -> tuple[list[Suggestion], dict, dict]:
+    """Steps 4-9: n suggestions for a condition; returns (suggestions, filter stats, timings)."""
+    validate_n(n)
+    if label is not None and label not in models.labels:
+        raise AssemblyError(f"unknown part label {label!r}; this category has "
+                            f"{', '.join(models.labels)}")
+    if resolution not in (64, 128):
+        raise AssemblyError(f"mesh resolution must be 64 or 128, got {resolution!r}")
+    filters = filters or FilterConfig()
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(stage: str, fraction: float) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[stage] = timings.get(stage, 0.0) + now - clock
+        clock = now
+        progress(fraction, stage)
+
+    gen = torch.Generator().manual_seed(int(seed))
+    m = max(n * oversample, n + 8)
+    z = sample_candidates(models, model, cond.y, m, gen)                              # 4
+    lap("sample", 0.2)
+    labels, label_prob, s, t, placed = name_and_place(models, z, cond.y)              # 5-6
+    if label is not None:
+        allowed = labels == models.labels.index(label)
+    else:
+        # A second seat or body is rarely wanted: prefer labels the assembly lacks.
+        missing = [models.labels.index(lb) for lb in models.labels
+                   if lb not in cond.present_labels]
+        allowed = np.isin(labels, missing) if missing else None
+    if exclude:
+        # Never hand back an excluded latent (the part being replaced): mask near-copies.
+        ex = np.asarray(exclude)
+        d = np.linalg.norm(z.numpy()[:, None] - ex[None], axis=2).min(1) / np.sqrt(z.shape[1])
+        near = d < filters.min_latent_distance
+        allowed = ~near if allowed is None else (allowed & ~near)
+    asm32 = prepare_volume(cond.grid)[0, 0].numpy() >= 0.5
+    scores = placement_scores(placed[:, 0].numpy(), asm32, filters)
+    chosen, stats = select_diverse(z.numpy(), n, scores, filters, allowed=allowed,
+                                   existing=existing)                                 # 7
+    if not chosen:
+        raise AssemblyError(f"the {model} model produced no usable part for this assembly "
+                            f"(all {m} candidates decoded empty); try another seed or model")
+    lap("place", 0.3)
+    suggestions = []
+    for k, i in enumerate(chosen):
+        verts, faces = mesh_latent(models, z[i], resolution)                          # 8
+        si, ti = float(s[i]), t[i].double().numpy()
+        suggestions.append(Suggestion(
+            verts=to_world(verts, si, ti, cond.frame), faces=faces,                   # 9
+            label=models.labels[int(labels[i])], label_prob=float(label_prob[i]),
+            latent=z[i].numpy().copy(), scale=si, translation=ti,
+            scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i])}))
+        lap("decode_mesh", 0.3 + 0.7 * (k + 1) / len(chosen))
+    return suggestions, stats.as_dict(), timings
+
+
+def suggest_round(models: Models, assembly: Assembly, n: int, model: str, seed: int,
+                  label: str | None = None, resolution: int = 64,
+                  filters: FilterConfig | None = None,
+                  exclude: list[np.ndarray] | None = None,
+                  progress: Progress = _no_progress) -> Round:
+    """Algorithm 1, steps 1-9, for one assembly."""
+    validate_n(n)
+    cond = condition_on(models, assembly)
+    suggestions, stats, timings = propose(models, cond, n, model, seed, label, resolution,
+                                          filters, exclude=exclude, progress=progress)
+    timings = {**cond.timings, **timings}
+    return Round(suggestions, cond, model, int(seed), stats, timings, label, resolution,
+                 excluded=list(exclude or []))

@@ -1,0 +1,122 @@
+"""Candidate filtering and diverse selection (beyond the paper).
+
+More candidates are sampled than asked for; the ones that duplicate another, overlap the
+assembly heavily or float away from it are dropped, and the n most diverse of the rest are kept
+by farthest-point selection in latent space. Each filter's firing count is reported.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+
+@dataclass
+class FilterConfig:
+    max_overlap: float = 0.15      # fraction of the part's volume inside the assembly
+    contact_voxels: int = 1        # at 32^3: the part must come this close to the assembly
+    min_latent_distance: float = 0.05  # per-dimension RMS distance below which two are duplicates
+    occupancy: float = 0.5
+
+
+@dataclass
+class FilterStats:
+    candidates: int = 0
+    duplicate: int = 0
+    overlap: int = 0
+    floating: int = 0
+    label: int = 0
+    empty: int = 0
+    kept: int = 0
+    fallback: int = 0  # returned although filtered out, because too few candidates passed
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class CandidateScores:
+    overlap: np.ndarray          # [m] fraction of part volume inside the assembly
+    contact: np.ndarray          # [m] bool: touches the assembly
+    volume: np.ndarray           # [m] occupied voxels of the placed part
+    reasons: list[str] = field(default_factory=list)
+
+
+def placement_scores(placed: np.ndarray, assembly: np.ndarray, cfg: FilterConfig
+                     ) -> CandidateScores:
+    """Scores of placed candidates ``[m, R, R, R]`` (probabilities) against the assembly grid."""
+    occ = placed >= cfg.occupancy
+    vol = occ.reshape(len(occ), -1).sum(1)
+    inside = (occ & assembly[None]).reshape(len(occ), -1).sum(1)
+    overlap = np.where(vol > 0, inside / np.maximum(vol, 1), 0.0)
+    if assembly.any():
+        near = ndimage.binary_dilation(assembly, iterations=cfg.contact_voxels)
+        contact = (occ & near[None]).reshape(len(occ), -1).any(1)
+    else:
+        contact = np.ones(len(occ), dtype=bool)  # nothing to touch yet
+    return CandidateScores(overlap=overlap, contact=contact, volume=vol)
+
+
+def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: FilterConfig,
+                   allowed: np.ndarray | None = None, existing: np.ndarray | None = None,
+                   ) -> tuple[list[int], FilterStats]:
+    """Indices of the ``n`` candidates to show, and how often each filter fired.
+
+    ``allowed`` masks candidates out (a requested label); ``existing`` are latents already shown
+    (a reroll must differ from them). Candidates failing a filter are used, best first, only when
+    too few pass; ``FilterStats.fallback`` counts those.
+    """
+    m = len(latents)
+    stats = FilterStats(candidates=m)
+    ok = np.ones(m, dtype=bool)
+    empty = scores.volume == 0
+    stats.empty = int(empty.sum())
+    ok &= ~empty
+    if allowed is not None:
+        stats.label = int((ok & ~allowed).sum())
+        ok &= allowed
+    over = ok & (scores.overlap > cfg.max_overlap)
+    stats.overlap = int(over.sum())
+    ok &= ~over
+    floating = ok & ~scores.contact
+    stats.floating = int(floating.sum())
+    ok &= ~floating
+
+    dim = latents.shape[1]
+    chosen: list[int] = []
+    ref = [] if existing is None else [e for e in np.asarray(existing)]
+
+    def min_dist(i: int) -> float:
+        others = ref + [latents[j] for j in chosen]
+        if not others:
+            return np.inf
+        d = np.linalg.norm(np.asarray(others) - latents[i], axis=1) / np.sqrt(dim)
+        return float(d.min())
+
+    pool = [i for i in range(m) if ok[i]]
+    dup = set()
+    while pool and len(chosen) < n:
+        # Farthest-point selection; the first pick (nothing to compare with) is the first
+        # candidate, i.e. an ordinary sample of the PSN.
+        dists = [min_dist(i) for i in pool]
+        best = int(np.argmax(dists))
+        if dists[best] < cfg.min_latent_distance:
+            dup.update(pool)  # everything left duplicates something shown
+            break
+        chosen.append(pool.pop(best))
+        for i in list(pool):
+            if min_dist(i) < cfg.min_latent_distance:
+                dup.add(i)
+                pool.remove(i)
+    stats.duplicate = len(dup)
+    stats.kept = len(chosen)
+    if len(chosen) < n:
+        # Too few passed: fill with the least bad of the rest, farthest first, never empty.
+        rest = [i for i in range(m) if i not in chosen and not empty[i]]
+        rest.sort(key=lambda i: (scores.overlap[i] > cfg.max_overlap, not scores.contact[i],
+                                 -min_dist(i)))
+        for i in rest[: n - len(chosen)]:
+            chosen.append(i)
+            stats.fallback += 1
+    return chosen, stats

@@ -1,0 +1,209 @@
+"""A suggestion session per category: loads the weights once, then suggests, rerolls, replaces.
+
+The one engine API used by the Blender panel, headless scripts and the evaluation::
+
+    session = Session("chair")
+    rnd = session.suggest(Assembly([PartMesh(verts, faces)]), n=4, model="cimle", seed=0)
+    rnd.suggestions[0].verts          # world coordinates, at the artist's scale
+    session.reroll(rnd, 2)            # a new sample in place of suggestion 2
+    session.replace(assembly, 0, n=4) # alternatives for part 0, conditioned on the others
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import pipeline
+from .assembly import Assembly, AssemblyError, Frame, PartMesh
+from .models.pcn import prepare_volume
+from .pipeline import Models, Round, Suggestion
+from .selection import FilterConfig
+from .weights import WeightsError, load_bundle
+
+SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
+CATEGORIES = ("chair", "airplane", "guitar")
+
+
+class CategoryError(LookupError):
+    """No weights for the requested category."""
+
+
+def weights_dirs(extra: str | os.PathLike | None = None) -> list[Path]:
+    """Where bundles are looked for: a user folder first (user-trained), then the shipped ones."""
+    dirs = []
+    if extra:
+        dirs.append(Path(extra))
+    dirs.append(SHIPPED_WEIGHTS)
+    return dirs
+
+
+def available_categories(extra: str | os.PathLike | None = None) -> list[str]:
+    found = []
+    for d in weights_dirs(extra):
+        if d.is_dir():
+            found += [p.name for p in sorted(d.iterdir()) if (p / "manifest.json").is_file()]
+    return sorted(set(found))
+
+
+def find_bundle(category: str, extra: str | os.PathLike | None = None) -> Path:
+    for d in weights_dirs(extra):
+        if (d / category / "manifest.json").is_file():
+            return d / category
+    have = available_categories(extra)
+    raise CategoryError(f"no weights for category {category!r}; available: "
+                        f"{', '.join(have) if have else 'none'}")
+
+
+def load_models(bundle: Path, device: str = "cpu") -> tuple[Models, dict]:
+    loaded = load_bundle(bundle, device=device)
+    mods, manifest = loaded["modules"], loaded["manifest"]
+    needed = ("pcn", "decoder", "classifier", "localizer_geometry_only")
+    missing = [name for name in needed if name not in mods]
+    psns = {name[4:]: m for name, m in mods.items() if name.startswith("psn_")}
+    if missing or not psns:
+        raise WeightsError(f"{bundle}: the bundle lacks "
+                           f"{', '.join(missing + ([] if psns else ['any psn_* model']))}")
+    # Ship whichever placement head the evaluation found better (manifest "placement_head").
+    head = manifest.get("placement_head", "assembly_aware")
+    use_aware = head == "assembly_aware" and "localizer" in mods
+    localizer = mods["localizer"] if use_aware else mods["localizer_geometry_only"]
+    labels = tuple(manifest.get("labels") or mods["classifier"].config.labels)
+    models = Models(autoencoder=mods["pcn"], localizer=localizer,
+                    localizer_geometry=mods["localizer_geometry_only"], decoder=mods["decoder"],
+                    classifier=mods["classifier"], psns=psns, labels=labels,
+                    assembly_aware=use_aware)
+    prior = mods.get("prior")
+    return models, {"manifest": manifest, "prior": prior}
+
+
+@dataclass
+class SynthesizedShape:
+    parts: list[Suggestion]
+    path: tuple[int, ...]  # branch taken at each iteration (for synthesis trees)
+
+
+class Session:
+    """Loads one category's weights once; every call is deterministic for its seed."""
+
+    def __init__(self, category: str, weights_dir: str | os.PathLike | None = None,
+                 device: str = "cpu", threads: int | None = None,
+                 filters: FilterConfig | None = None):
+        if threads:
+            torch.set_num_threads(int(threads))
+        if device == "cuda" and not torch.cuda.is_available():
+            device = "cpu"  # a preference for CUDA on a machine without it is not an error
+        self.category = category
+        self.bundle = find_bundle(category, weights_dir)
+        self.models, extra = load_models(self.bundle, device)
+        self.manifest: dict = extra["manifest"]
+        self.prior = extra["prior"]
+        self.filters = filters or FilterConfig()
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return self.models.labels
+
+    @property
+    def psn_kinds(self) -> list[str]:
+        return sorted(self.models.psns)
+
+    # -- suggestions -----------------------------------------------------------------------
+
+    def suggest(self, assembly: Assembly, n: int = 4, model: str = "cimle", seed: int = 0,
+                label: str | None = None, resolution: int = 64,
+                progress: pipeline.Progress | None = None) -> Round:
+        """n suggestions complementing ``assembly``; the frame is estimated once and kept."""
+        rnd = pipeline.suggest_round(self.models, assembly, n, model, seed, label, resolution,
+                                     self.filters, progress=progress or pipeline._no_progress)
+        assembly.frame = rnd.frame
+        return rnd
+
+    def reroll(self, rnd: Round, index: int) -> Suggestion:
+        """A new sample in place of ``rnd.suggestions[index]``, unlike all the others shown."""
+        if not 0 <= index < len(rnd.suggestions):
+            raise AssemblyError(f"suggestion index {index} out of range 0..{len(rnd.suggestions) - 1}")
+        rnd.rerolls += 1
+        seed = int(np.random.SeedSequence([rnd.seed, rnd.rerolls]).generate_state(1)[0])
+        existing = [s.latent for s in rnd.suggestions]
+        new, _, _ = pipeline.propose(self.models, rnd.cond, 1, rnd.model, seed, rnd.label,
+                                     rnd.resolution, self.filters, existing=existing,
+                                     exclude=rnd.excluded or None)
+        rnd.suggestions[index] = new[0]
+        return new[0]
+
+    def replace(self, assembly: Assembly, part_index: int, n: int = 4, model: str = "cimle",
+                seed: int = 0, resolution: int = 64) -> Round:
+        """Suggestions to replace one part, conditioned on the others (same label by default)."""
+        removed = assembly.parts[part_index] if 0 <= part_index < len(assembly.parts) else None
+        rest = assembly.without(part_index)
+        if not rest.parts:
+            raise AssemblyError("replacing the only part leaves nothing to condition on; "
+                                "use initial_parts instead")
+        if rest.frame is None:
+            rest.frame = pipeline.estimate_frame(self.models, assembly)
+            assembly.frame = rest.frame
+        z_removed, label = self._encode_part(removed, rest.frame)
+        rnd = pipeline.suggest_round(self.models, rest, n, model, seed, label, resolution,
+                                     self.filters, exclude=[z_removed])
+        return rnd
+
+    @torch.no_grad()
+    def _encode_part(self, part: PartMesh, frame: Frame) -> tuple[np.ndarray, str]:
+        grid, _, _ = pipeline.normalised_part_grid(pipeline.part_triangles([part]))
+        z = self.models.autoencoder.encode(prepare_volume(grid))
+        label = part.label if part.label in self.labels else self.labels[
+            int(self.models.classifier(z).argmax(1))]
+        return z[0].numpy(), label
+
+    # -- starting parts and batch synthesis ------------------------------------------------
+
+    @torch.no_grad()
+    def initial_parts(self, n: int = 4, seed: int = 0, label: str | None = None,
+                      frame: Frame | None = None, resolution: int = 64) -> list[Suggestion]:
+        """Starting parts sampled from the learned latent space (per-label Gaussian prior)."""
+        pipeline.validate_n(n)
+        if self.prior is None:
+            raise WeightsError(f"{self.bundle}: the bundle has no latent prior for initial parts")
+        if label is not None and label not in self.labels:
+            raise AssemblyError(f"unknown part label {label!r}; this category has "
+                                f"{', '.join(self.labels)}")
+        frame = frame or Frame((0.0, 0.0, 0.0), 1.0)
+        gen = torch.Generator().manual_seed(int(seed))
+        z, labels = self.prior.sample(n, gen, None if label is None else self.labels.index(label))
+        vol = torch.sigmoid(self.models.autoencoder.decode(z))
+        s, t = self.models.localizer_geometry(vol)
+        out = []
+        for i in range(n):
+            verts, faces = pipeline.mesh_latent(self.models, z[i], resolution)
+            si, ti = float(s[i]), t[i].double().numpy()
+            out.append(Suggestion(pipeline.to_world(verts, si, ti, frame), faces,
+                                  self.labels[int(labels[i])], 1.0, z[i].numpy().copy(), si, ti))
+        return out
+
+    def synthesize(self, iterations: int = 3, branching: int = 1, seed: int = 0,
+                   model: str = "cimle", start_label: str | None = None,
+                   resolution: int = 64) -> list[SynthesizedShape]:
+        """The paper's iterative loop with automated selection: one initial part, then
+        ``iterations`` rounds; each shape so far grows into ``branching`` shapes per round
+        (suggestions drawn farthest-point, so branches differ). Returns every leaf shape."""
+        if iterations < 0 or branching < 1:
+            raise AssemblyError("iterations must be >= 0 and branching >= 1")
+        start = self.initial_parts(1, seed, start_label or self.labels[0],
+                                   resolution=resolution)[0]
+        frame = Frame((0.0, 0.0, 0.0), 1.0)
+        leaves = [SynthesizedShape([start], ())]
+        for it in range(iterations):
+            grown = []
+            for k, leaf in enumerate(leaves):
+                asm = Assembly([p.as_part() for p in leaf.parts], frame)
+                step_seed = int(np.random.SeedSequence([seed, it, k]).generate_state(1)[0])
+                rnd = pipeline.suggest_round(self.models, asm, branching, model, step_seed,
+                                             resolution=resolution, filters=self.filters)
+                for b, sug in enumerate(rnd.suggestions):
+                    grown.append(SynthesizedShape(leaf.parts + [sug], leaf.path + (b,)))
+            leaves = grown
+        return leaves
