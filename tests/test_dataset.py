@@ -1,0 +1,138 @@
+"""Dataset preprocessing and loading: determinism, labels, placement round trip, split, samples."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.meshes import cube
+from weights_tools.dataset import (DatasetError, iou, load_dataset, place_grid, preprocess)
+from weights_tools.shapes import Part, Shape
+
+
+def box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    v, f = cube(size=1.0)
+    return (v + 0.5) * (hi - lo) + lo, f
+
+
+def boxy_chair(i: int) -> Shape:
+    """A chair of boxes whose parts are several voxels thick (clean IoU at 64^3)."""
+    w = 0.5 + 0.05 * i
+    parts = [Part("seat", *box((-w, -0.5, 0.4), (w, 0.5, 0.7))),
+             Part("back", *box((-w, 0.2, 0.7), (w, 0.5, 1.3 + 0.05 * i))),
+             Part("legs", *box((-w, -0.5, 0.0), (w, 0.5, 0.4)))]
+    if i % 2:
+        parts.append(Part("arms", *box((-w - 0.3, -0.4, 0.7), (-w, 0.2, 1.0))))
+    return Shape(f"boxy_{i}", "chair", parts)
+
+
+SHAPES = [boxy_chair(i) for i in range(5)]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    a = tmp_path_factory.mktemp("a")
+    summary = preprocess(SHAPES, "chair", a, samples=1024, seed=3, progress=False)
+    return a, summary, load_dataset(a)
+
+
+def test_same_seed_same_bytes(built, tmp_path):
+    a, summary, _ = built
+    s2 = preprocess(SHAPES, "chair", tmp_path, samples=1024, seed=3, progress=False)
+    assert s2.hash == summary.hash
+    for f in ("parts.npz", "shapes.npz", "meshes.npz", "meta.json"):
+        assert (a / f).read_bytes() == (tmp_path / f).read_bytes(), f
+
+
+def test_labels_and_counts(built):
+    _, summary, d = built
+    assert d.labels == ["seat", "back", "legs", "arms"]
+    assert d.names == [s.name for s in SHAPES]
+    for i, s in enumerate(SHAPES):
+        assert [d.labels[d.label[p]] for p in d.parts_of_shape(i)] == s.labels
+    assert summary.label_counts == {"seat": 5, "back": 5, "legs": 5, "arms": 2}
+    assert summary.part_count_histogram == {"3": 3, "4": 2}
+    meta = json.loads((built[0] / "meta.json").read_text())
+    assert meta["hash"] == summary.hash and meta["resolution"] == 64
+
+
+def test_frames(built):
+    _, _, d = built
+    assert d.scale.max() <= 1.0 + 1e-6 and d.scale.min() > 0
+    assert np.abs(d.translation).max() <= 0.5 + 1e-6
+    for i in range(len(d)):
+        v = np.concatenate([d.part_mesh(p)[0] for p in d.parts_of_shape(i)])
+        ext = v.max(0) - v.min(0)
+        assert abs(ext.max() - 1) < 1e-5 and np.abs(v.max(0) + v.min(0)).max() < 1e-5
+        assert np.abs(d.surface_points[i]).max() <= 0.5 + 1e-5
+    g = d.part_grids()
+    assert g.shape == (d.n_parts, 64, 64, 64) and g.dtype == bool
+    assert (d.part_grids(3) == g[3]).all() and (d.placed_grids([1, 2]) == d.placed_grids()[1:3]).all()
+
+
+def test_placement_round_trip(built):
+    _, _, d = built
+    ious = [iou(place_grid(d.part_grids(p), d.scale[p], d.translation[p]), d.placed_grids(p))
+            for p in range(d.n_parts)]
+    # Two quantisations (part grid, then shape grid) can each move a face by half a voxel, so a
+    # 15-voxel slab may lose 2 voxels (IoU ~0.87); on average the round trip is >= 0.9.
+    assert np.mean(ious) >= 0.93 and min(ious) >= 0.85, np.round(ious, 3)
+
+
+def test_split(built):
+    _, _, d = built
+    tr, te = set(d.train_shapes.tolist()), set(d.test_shapes.tolist())
+    assert not tr & te and tr | te == set(range(len(d))) and len(te) == 1
+    parts = np.concatenate([d.split_parts("train"), d.split_parts("test")])
+    assert sorted(parts.tolist()) == list(range(d.n_parts))
+
+
+def test_samples_agree_with_grid(built):
+    _, _, d = built
+    assert d.sample_points.shape == (d.n_parts, 1024, 3)
+    for p in range(d.n_parts):
+        q = d.sample_points[p].astype(np.float64)
+        occ = d.sample_occ[p].astype(bool)
+        assert 0.2 < occ[:512].mean() < 0.8  # near-surface half straddles the surface
+        ijk = np.clip(np.floor((q + 0.5) * 64).astype(int), 0, 63)
+        agree = (d.part_grids(p)[tuple(ijk.T)] == occ).mean()
+        assert agree > 0.75, (p, agree)  # disagreement only within a coarse voxel of the surface
+        far = d.part_grids(p)[tuple(ijk[512:].T)] == occ[512:]
+        assert far.mean() > 0.95
+
+
+def test_procedural_chairs_shape_iou(tmp_path):
+    procedural = pytest.importorskip("weights_tools.procedural")
+    shapes = procedural.generate_many("chair", 2, seed=0)
+    preprocess(shapes, "chair", tmp_path, samples=256, progress=False)
+    d = load_dataset(tmp_path)
+    for i in range(len(d)):
+        ps = list(d.parts_of_shape(i))
+        placed = np.logical_or.reduce([place_grid(d.part_grids(p), d.scale[p], d.translation[p])
+                                       for p in ps])
+        assert iou(placed, d.placed_grids(ps).any(0)) >= 0.8
+
+
+def test_bad_shapes_skipped(tmp_path):
+    one = Shape("lonely", "chair", [Part("seat", *box((0, 0, 0), (1, 1, 1)))])
+    odd = Shape("oddlabel", "chair", [Part("seat", *box((0, 0, 0), (1, 1, 1))),
+                                     Part("wheel", *box((0, 0, 1), (1, 1, 2)))])
+    s = preprocess([one, SHAPES[0], odd], "chair", tmp_path, samples=256, progress=False)
+    assert s.n_shapes == 1
+    assert any("lonely" in w for w in s.warnings) and any("wheel" in w for w in s.warnings)
+
+
+def test_corrupt_files(built, tmp_path):
+    import shutil
+    d = tmp_path / "d"
+    shutil.copytree(built[0], d)
+    (d / "shapes.npz").write_bytes(b"garbage")
+    with pytest.raises(DatasetError, match="shapes.npz"):
+        load_dataset(d)
+    (d / "parts.npz").unlink()
+    with pytest.raises(DatasetError, match="parts.npz"):
+        load_dataset(d)
+    with pytest.raises(DatasetError, match="meta.json"):
+        load_dataset(tmp_path / "nothing")
