@@ -141,3 +141,78 @@ def test_grid_centres_order():
     c = frames.grid_centres(4)
     assert c.shape == (64, 3)
     assert torch.allclose(c[1], torch.tensor([-0.375, -0.375, -0.125]))  # z fastest
+
+
+class _ToyDataset:
+    """Dataset double in the on-disk layout (packed 64^3 grids): shapes of 3 random parts."""
+
+    def __init__(self, n_shapes=6, seed=0):
+        res = 64
+        rng = np.random.default_rng(seed)
+        c = (np.arange(res) + 0.5) / res - 0.5
+        p = np.stack(np.meshgrid(c, c, c, indexing="ij"), -1)
+        part, placed, sc, tr, sidx = [], [], [], [], []
+        for si in range(n_shapes):
+            for j in range(3):
+                half = rng.uniform(0.2, 0.5, 3)
+                half[j] = 0.5
+                g = np.all(np.abs(p) <= half, -1)
+                s = rng.uniform(0.3, 0.7)
+                t = rng.uniform(-(0.5 - s / 2), 0.5 - s / 2, 3)
+                q = (p - t) / s
+                pl = np.all(np.abs(q) <= half, -1)
+                part.append(np.packbits(g.reshape(-1)))
+                placed.append(np.packbits(pl.reshape(-1)))
+                sc.append(s)
+                tr.append(t)
+                sidx.append(si)
+        k = 256
+        pts = rng.uniform(-0.5, 0.5, (len(part), k, 3)).astype(np.float16)
+        occ = np.stack([np.all(np.abs(pts[i]) <= 0.3, -1) for i in range(len(part))])
+        self.parts = {"part_grid": np.stack(part), "placed_grid": np.stack(placed),
+                      "scale": np.float32(sc), "translation": np.float32(tr),
+                      "shape_index": np.int32(sidx), "sample_points": pts,
+                      "sample_occ": occ.astype(np.uint8)}
+        self.shapes = {"name": np.array([f"s{i}" for i in range(n_shapes)]),
+                       "part_ptr": np.arange(0, 3 * n_shapes + 1, 3, dtype=np.int32)}
+        self.meta = {"category": "chair", "resolution": 64, "hash": "toy",
+                     "split": {"train": list(range(n_shapes - 2)),
+                               "test": list(range(n_shapes - 2, n_shapes))}}
+
+
+def test_pipeline_pcn_decoder_export_on_toy_data(tmp_path):
+    from diverse_parts.engine import weights
+    from diverse_parts.engine.models.config import DecoderTrainConfig, PCNTrainConfig
+    from weights_tools import export, train_pcn
+
+    ds = _ToyDataset()
+    data = train_pcn.prepare_data(ds)
+    assert data.part32.shape == (18, 1, 32, 32, 32) and len(data.test) == 6
+    # "others" of part 0 = union of parts 1 and 2 of its shape
+    assert torch.equal(data.others32[0] > 0, (data.placed32[1] > 0) | (data.placed32[2] > 0))
+    m = train_pcn.train_pcn(
+        tmp_path, data, ae_cfg=AutoencoderConfig(channels=(4, 8, 8, 16), latent_dim=16),
+        loc_cfg=LocalizerConfig(channels=(4, 4, 8, 8), hidden=(16,), latent_dim=16),
+        tcfg=PCNTrainConfig(epochs=2, batch_size=6), eval_every=1, progress=False)
+    for k in ("pcn_iou", "placed_iou", "placement_translation_error", "placement_scale_error",
+              "geometry_only_placed_iou", "geometry_only_placement_translation_error",
+              "geometry_only_placement_scale_error"):
+        assert 0.0 <= m[k] < 10, k
+    d = train_pcn.train_decoder(
+        tmp_path, data, (ds.parts["sample_points"], ds.parts["sample_occ"]),
+        cfg=ImplicitConfig(latent_dim=16, hidden=(16, 16)),
+        tcfg=DecoderTrainConfig(epochs=3, batch_size=6, points_per_part=128), eval_parts=2,
+        progress=False)
+    assert 0.0 <= d["decoder_iou"] <= 1.0
+    assert (tmp_path / "ckpt" / "pcn.pt").is_file() and (tmp_path / "logs" / "pcn.jsonl").is_file()
+    man = export.export(tmp_path, tmp_path / "bundle", "chair")
+    assert set(man["models"]) == {"pcn", "localizer", "localizer_geometry_only", "decoder"}
+    assert "decoder_iou" in man["metrics"] and "pcn_iou" in man["metrics"]
+    b = weights.load_bundle(tmp_path / "bundle")
+    assert b["modules"]["localizer"].cfg.assembly_aware
+    # resuming a finished stage trains nothing more and gives the same metrics
+    m2 = train_pcn.train_pcn(
+        tmp_path, data, ae_cfg=AutoencoderConfig(channels=(4, 8, 8, 16), latent_dim=16),
+        loc_cfg=LocalizerConfig(channels=(4, 4, 8, 8), hidden=(16,), latent_dim=16),
+        tcfg=PCNTrainConfig(epochs=2, batch_size=6), eval_every=1, progress=False)
+    assert m2 == m

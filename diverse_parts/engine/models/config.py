@@ -47,8 +47,9 @@ class LocalizerConfig(ConfigBase):
     ``assembly_aware``: also feed the assembly code y (latent_dim) after the conv features.
     """
     res: int = 32
-    channels: tuple = (16, 32, 64, 128)
-    hidden: tuple = (256, 128, 64)
+    # narrower than the autoencoder: it regresses 4 numbers, and 3-D convs dominate CPU time
+    channels: tuple = (8, 16, 32, 64)
+    hidden: tuple = (128, 64)
     latent_dim: int = 128
     assembly_aware: bool = False
     leaky: float = 0.2
@@ -64,8 +65,10 @@ class ImplicitConfig(ConfigBase):
 
 @dataclass
 class PCNTrainConfig(ConfigBase):
-    epochs: int = 40
-    batch_size: int = 32
+    # ~1.5-3.5 s per batch of 16+16 on 2 shared CPU cores (measured): 12 epochs over ~1600
+    # parts fit the 25 min budget
+    epochs: int = 12
+    batch_size: int = 16
     lr_ae: float = 1e-3
     lr_loc: float = 1e-3
     # first fraction of epochs: the localiser sees the GT part volume (teacher forcing)
@@ -78,9 +81,10 @@ class PCNTrainConfig(ConfigBase):
 
 @dataclass
 class DecoderTrainConfig(ConfigBase):
-    epochs: int = 60
+    # ~1.7 s per batch of 32 parts x 1024 points on 2 shared CPU cores (measured)
+    epochs: int = 15
     batch_size: int = 32
-    points_per_part: int = 2048
+    points_per_part: int = 1024
     lr: float = 1e-3
     # coarse-to-fine schedule: fractions of epochs spent on 16^3, then 32^3 grid points; the rest
     # on dataset near-surface/uniform samples mixed with 64^3 voxel centres

@@ -1,0 +1,72 @@
+"""``python -m weights_tools export --run runs/chair --out diverse_parts/weights/chair``.
+
+Copies every model a run holds in ``<run>/weights`` (pcn, localizer, localizer_geometry_only,
+decoder, psn_*, classifier, ...), each re-verified and re-written as fp16 safetensors + JSON by
+``engine.weights``, and writes ``manifest.json`` with configs, the dataset summary and hash,
+training times, test metrics (under "metrics") and the sha256 of every file.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+from diverse_parts.engine import weights
+
+REQUIRED = ("pcn", "localizer", "localizer_geometry_only", "decoder")
+MAX_BYTES = 15 * 1024 * 1024
+
+
+def export(run: str | Path, out: str | Path, category: str | None = None,
+           require: tuple = REQUIRED) -> dict:
+    run, out = Path(run), Path(out)
+    src = run / "weights"
+    names = sorted(p.stem for p in src.glob("*.safetensors")) if src.is_dir() else []
+    missing = [n for n in require if n not in names]
+    if missing:
+        raise weights.WeightsError(f"{src}: missing trained models {missing}")
+    out.mkdir(parents=True, exist_ok=True)
+    for p in out.iterdir():  # stale files from an earlier export would enter the manifest
+        if p.is_file() and (p.suffix in (".safetensors", ".json")):
+            p.unlink()
+    for n in names:
+        module = weights.load_module(src, n)  # verifies the run's sha256, rebuilds the model
+        rec = json.loads((src / f"{n}.json").read_text())
+        cfg = type(module.cfg).from_dict(rec["config"]) if hasattr(module, "cfg") else None
+        if cfg is None:
+            shutil.copy2(src / f"{n}.safetensors", out / f"{n}.safetensors")
+            shutil.copy2(src / f"{n}.json", out / f"{n}.json")
+        else:
+            weights.save_module(out, n, module, cfg)
+    def _j(name):
+        p = run / name
+        return json.loads(p.read_text()) if p.is_file() else {}
+
+    metrics = {}
+    for stage_metrics in _j("metrics.json").values():
+        metrics.update(stage_metrics)
+    dataset = _j("dataset.json")
+    info = {"format": 1, "category": category or dataset.get("category"), "dataset": dataset,
+            "dataset_hash": dataset.get("hash"), "training_seconds": _j("timings.json"),
+            "metrics": metrics}
+    man = weights.write_manifest(out, info)
+    total = sum((out / f).stat().st_size for f in man["files"]) + (out / weights.MANIFEST
+                                                                     ).stat().st_size
+    if total > MAX_BYTES:
+        raise weights.WeightsError(f"{out}: bundle is {total / 2**20:.1f} MiB, over "
+                                   f"{MAX_BYTES / 2**20:.0f} MiB")
+    weights.load_bundle(out)  # the bundle must load as the add-on will load it
+    man["bytes"] = total
+    return man
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="python -m weights_tools export")
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--category", default=None)
+    a = ap.parse_args(argv)
+    man = export(a.run, a.out, a.category)
+    print(f"exported {sorted(man['models'])} to {a.out} ({man['bytes'] / 2**20:.2f} MiB)")
+    return 0

@@ -1,0 +1,118 @@
+"""``python -m weights_tools train``: train one category's models stage by stage.
+
+    python -m weights_tools train --category chair --data data/chair --out runs/chair \
+        --stage pcn|decoder|psn|all --psn mdn,cgan,cimle,cddpm --device cpu --epochs-scale 1 \
+        --seed 0
+
+Stages write their final weights to ``<out>/weights`` (engine.weights format), resumable
+checkpoints to ``<out>/ckpt``, epoch logs to ``<out>/logs/*.jsonl``, test metrics to
+``<out>/metrics.json`` and wall-clock seconds per stage to ``<out>/timings.json``. Re-running
+a stage resumes from its checkpoint. ``export`` then builds the bundle from ``<out>``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+STAGES = ("pcn", "decoder", "psn")
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _record_timing(out: Path, stage: str, seconds: float) -> None:
+    p = out / "timings.json"
+    t = json.loads(p.read_text()) if p.is_file() else {}
+    t[stage] = round(seconds, 2)
+    t["total"] = round(sum(v for k, v in t.items() if k != "total"), 2)
+    p.write_text(json.dumps(t, indent=2, sort_keys=True))
+
+
+def dataset_summary(ds, path: str) -> dict:
+    meta = dict(getattr(ds, "meta", {}) or {})
+    keep = ("category", "labels", "resolution", "seed", "source", "hash", "label_counts",
+            "part_count_histogram")
+    out = {k: meta[k] for k in keep if k in meta}
+    split = meta.get("split", {})
+    out["n_train_shapes"] = len(split.get("train", []))
+    out["n_test_shapes"] = len(split.get("test", []))
+    out["path"] = str(path)
+    return out
+
+
+def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,
+               epochs_scale: float, data_path: str = "") -> dict:
+    """Run ``stages`` in order on a loaded dataset; returns {stage: metrics}."""
+    from weights_tools import train_pcn
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "dataset.json").write_text(json.dumps(dataset_summary(ds, data_path), indent=2))
+    results = {}
+    data = None
+    for stage in stages:
+        seed_everything(seed)
+        t0 = time.time()
+        if stage in ("pcn", "decoder") and data is None:
+            t1 = time.time()
+            data = train_pcn.prepare_data(ds)
+            print(f"[data] {data.part32.shape[0]} parts ({len(data.train)} train, "
+                  f"{len(data.test)} test) prepared in {time.time() - t1:.1f} s")
+        if stage == "pcn":
+            results[stage] = train_pcn.train_pcn(out, data, device, seed, epochs_scale)
+        elif stage == "decoder":
+            try:
+                samples = (train_pcn._get(ds, "parts", "sample_points"),
+                           train_pcn._get(ds, "parts", "sample_occ"))
+            except (AttributeError, KeyError):
+                samples = None
+            results[stage] = train_pcn.train_decoder(out, data, samples, device, seed,
+                                                     epochs_scale)
+        elif stage == "psn":
+            try:  # written separately; imported only when the stage runs
+                from weights_tools.train_psn import train_psn
+            except ModuleNotFoundError as e:
+                raise SystemExit(f"psn stage unavailable: {e}") from None
+            results[stage] = train_psn(out, ds, psn_kinds, device, seed, epochs_scale)
+        else:
+            raise ValueError(f"unknown stage {stage}")
+        _record_timing(out, stage, time.time() - t0)
+        print(f"[{stage}] done in {time.time() - t0:.1f} s: {results[stage]}")
+    return results
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="python -m weights_tools train")
+    ap.add_argument("--category", required=True)
+    ap.add_argument("--data", required=True, help="dataset directory (weights_tools.dataset)")
+    ap.add_argument("--out", required=True, help="run directory, e.g. runs/chair")
+    ap.add_argument("--stage", default="all", choices=STAGES + ("all",))
+    ap.add_argument("--psn", default="mdn,cgan,cimle,cddpm")
+    ap.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    ap.add_argument("--epochs-scale", type=float, default=1.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    if a.device == "cuda" and not torch.cuda.is_available():
+        print("CUDA requested but not available")
+        return 2
+    from weights_tools.dataset import load_dataset
+
+    ds = load_dataset(a.data)
+    cat = (getattr(ds, "meta", {}) or {}).get("category")
+    if cat and cat != a.category:
+        print(f"dataset {a.data} is category {cat!r}, not {a.category!r}")
+        return 2
+    stages = list(STAGES) if a.stage == "all" else [a.stage]
+    run_stages(Path(a.out), ds, stages, [k for k in a.psn.split(",") if k], a.device, a.seed,
+               a.epochs_scale, a.data)
+    return 0

@@ -1,0 +1,452 @@
+"""Training stages ``pcn`` (autoencoder + both localisers) and ``decoder`` (implicit decoder).
+
+Run directory layout (shared with the PSN stage)::
+
+    runs/<cat>/weights/<name>.safetensors|.json   final fp16 weights (engine.weights.save_module)
+    runs/<cat>/ckpt/<stage>.pt                     resumable state dicts (torch.save, loaded with
+                                                   weights_only=True; never exported)
+    runs/<cat>/logs/<stage>.jsonl                  one JSON record per epoch / evaluation
+    runs/<cat>/metrics.json                        {stage: test metrics}
+    runs/<cat>/timings.json                        {stage: seconds}, written by train.py
+
+Teacher forcing: for the first ``teacher_forcing_frac`` of the epochs the localisers see the
+ground-truth part volume — early reconstructions are blobs that carry no placement cue, so the
+localisers would otherwise learn only the mean placement. Afterwards they see the (detached)
+decoded volume, which is what they get at suggestion time (a volume decoded from a PSN latent).
+The last ``loc_only_frac`` of the epochs freezes the autoencoder and trains only the localisers
+on its final reconstructions (the paper's "STN only" phase).
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from diverse_parts.engine import frames, weights
+from diverse_parts.engine.models.config import (AutoencoderConfig, DecoderTrainConfig,
+                                                ImplicitConfig, LocalizerConfig, PCNTrainConfig)
+from diverse_parts.engine.models.implicit import ImplicitDecoder
+from diverse_parts.engine.models.pcn import (Localizer, PartAutoencoder, binarize, iou,
+                                             pcn_losses, prepare_volume)
+
+try:
+    from tqdm import tqdm
+except ImportError:  # pragma: no cover
+    def tqdm(it, **_):
+        return it
+
+RES = 32  # convolutional resolution
+
+
+# ----------------------------------------------------------------------------- data access
+def _get(ds, group: str, name: str):
+    """Array ``name``: an attribute of the dataset or an item of ``ds.<group>`` (parts/shapes)."""
+    if hasattr(ds, name):
+        v = getattr(ds, name)
+        return v() if callable(v) else v
+    g = getattr(ds, group, None)
+    if g is not None:
+        return getattr(g, name) if hasattr(g, name) else g[name]
+    raise AttributeError(f"dataset has no {name!r} (nor {group}.{name})")
+
+
+def _grid_res(ds) -> int:
+    meta = getattr(ds, "meta", {}) or {}
+    return int(meta.get("resolution", meta.get("R", 64)))
+
+
+def _unpack(chunk: np.ndarray, res: int) -> np.ndarray:
+    """Packed uint8 [k, res^3/8] or bool [k, res, res, res] -> bool [k, res, res, res]."""
+    a = np.asarray(chunk)
+    if a.dtype == np.uint8 and a.ndim == 2:
+        return np.unpackbits(a, axis=1, count=res ** 3).reshape(-1, res, res, res).astype(bool)
+    return a.reshape(-1, res, res, res).astype(bool)
+
+
+def _packed(chunk: np.ndarray, res: int) -> np.ndarray:
+    a = np.asarray(chunk)
+    if a.dtype == np.uint8 and a.ndim == 2:
+        return a
+    return np.packbits(a.reshape(a.shape[0], -1), axis=1)
+
+
+def split_shapes(ds, split: str) -> np.ndarray:
+    ids = list(ds.meta["split"][split])
+    if all(isinstance(i, (int, np.integer)) for i in ids):
+        return np.asarray(ids, dtype=np.int64)
+    pos = {str(n): i for i, n in enumerate(_get(ds, "shapes", "name"))}
+    return np.asarray([pos[str(i)] for i in ids], dtype=np.int64)
+
+
+@dataclass
+class PartData:
+    """Everything the PCN/decoder stages need, prepared once (32^3 volumes as float16)."""
+    part32: torch.Tensor        # [P, 1, 32, 32, 32] normalised part, pooled occupancy
+    placed32: torch.Tensor      # [P, 1, 32, 32, 32] part placed in the shape grid
+    others32: torch.Tensor      # [P, 1, 32, 32, 32] union of the OTHER parts of its shape
+    scale: torch.Tensor         # [P]
+    translation: torch.Tensor   # [P, 3]
+    part64: np.ndarray          # uint8 [P, 64^3/8] packed normalised part grids
+    train: np.ndarray           # int64 part indices of the train split
+    test: np.ndarray            # int64 part indices of the test split
+    res64: int
+
+
+def prepare_data(ds, chunk: int = 64) -> PartData:
+    res = _grid_res(ds)
+    part_raw = _get(ds, "parts", "part_grid")
+    placed_raw = _get(ds, "parts", "placed_grid")
+    part_ptr = np.asarray(_get(ds, "shapes", "part_ptr"), dtype=np.int64)
+    n_parts = int(part_ptr[-1])
+    part32 = torch.empty(n_parts, 1, RES, RES, RES, dtype=torch.float16)
+    placed32 = torch.empty_like(part32)
+    others32 = torch.empty_like(part32)
+    part64 = []
+    for a in range(0, n_parts, chunk):
+        b = min(a + chunk, n_parts)
+        g = _unpack(part_raw[a:b], res)
+        part32[a:b] = prepare_volume(g, RES).half()
+        part64.append(_packed(part_raw[a:b], res))
+    for si in range(len(part_ptr) - 1):  # per shape: placed grids and unions of the others
+        a, b = int(part_ptr[si]), int(part_ptr[si + 1])
+        g = _unpack(placed_raw[a:b], res)
+        placed32[a:b] = prepare_volume(g, RES).half()
+        for j in range(b - a):
+            others = np.zeros_like(g[0])
+            for k in range(b - a):
+                if k != j:
+                    others |= g[k]
+            others32[a + j] = prepare_volume(others[None], RES)[0].half()
+
+    def parts_of(shapes):
+        return np.concatenate([np.arange(part_ptr[s], part_ptr[s + 1]) for s in shapes]
+                              ).astype(np.int64)
+
+    return PartData(part32, placed32, others32,
+                    torch.as_tensor(np.asarray(_get(ds, "parts", "scale"), np.float32)),
+                    torch.as_tensor(np.asarray(_get(ds, "parts", "translation"), np.float32)),
+                    np.concatenate(part64), parts_of(split_shapes(ds, "train")),
+                    parts_of(split_shapes(ds, "test")), res)
+
+
+# ----------------------------------------------------------------------------- helpers
+class JsonlLog:
+    def __init__(self, path: Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+
+    def write(self, **rec) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+
+def _update_metrics(run_dir: Path, stage: str, metrics: dict) -> None:
+    p = run_dir / "metrics.json"
+    allm = json.loads(p.read_text()) if p.is_file() else {}
+    allm[stage] = metrics
+    p.write_text(json.dumps(allm, indent=2, sort_keys=True))
+
+
+def _save_ckpt(path: Path, state: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def _load_ckpt(path: Path, config: dict) -> dict | None:
+    if not path.is_file():
+        return None
+    state = torch.load(path, weights_only=True, map_location="cpu")
+    if state.get("config") != json.dumps(config, sort_keys=True):
+        print(f"[resume] {path} was made with another config: starting afresh")
+        return None
+    return state
+
+
+def _batches(idx: np.ndarray, bs: int, seed: int, epoch: int) -> list[np.ndarray]:
+    rng = np.random.default_rng([seed, epoch])
+    perm = idx[rng.permutation(len(idx))]
+    return [perm[i:i + bs] for i in range(0, len(perm), bs)]
+
+
+# ----------------------------------------------------------------------------- PCN stage
+@torch.no_grad()
+def evaluate_pcn(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, device,
+                 bs: int = 64) -> dict:
+    """Test metrics (fractions). Localisers see the decoded volume, as at suggestion time."""
+    ae.eval()
+    loc_aware.eval()
+    loc_geo.eval()
+    ious, acc = [], {"": ([], [], []), "geometry_only_": ([], [], [])}
+    for a in range(0, len(idx), bs):
+        i = idx[a:a + bs]
+        vol = data.part32[i].float().to(device)
+        placed_gt = binarize(data.placed32[i].float().to(device))
+        s, t = data.scale[i].to(device), data.translation[i].to(device)
+        rec = torch.sigmoid(ae(vol)[0])
+        ious.append(iou(binarize(rec), binarize(vol)).cpu())
+        y = ae.encode(data.others32[i].float().to(device))
+        for key, (s_hat, t_hat) in (("", loc_aware(rec, y)), ("geometry_only_", loc_geo(rec))):
+            placed = frames.place_volume(rec, s_hat, t_hat, RES)
+            acc[key][0].append(torch.linalg.vector_norm(t_hat - t, dim=1).cpu())
+            acc[key][1].append(((s_hat - s).abs() / s).cpu())
+            acc[key][2].append(iou(binarize(placed), placed_gt).cpu())
+    out = {"pcn_iou": float(torch.cat(ious).mean()), "n_test_parts": int(len(idx))}
+    for key, (te, se, pi) in acc.items():
+        out[f"{key}placement_translation_error"] = float(torch.cat(te).mean())
+        out[f"{key}placement_scale_error"] = float(torch.cat(se).median())
+        out[f"{key}placed_iou"] = float(torch.cat(pi).mean())
+    return out
+
+
+def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: int = 0,
+              epochs_scale: float = 1.0, ae_cfg: AutoencoderConfig | None = None,
+              loc_cfg: LocalizerConfig | None = None, tcfg: PCNTrainConfig | None = None,
+              eval_every: int = 5, progress: bool = True) -> dict:
+    """Train the autoencoder and both localisers; save weights; return test metrics."""
+    run_dir = Path(run_dir)
+    ae_cfg = ae_cfg or AutoencoderConfig(res=RES)
+    loc_cfg = loc_cfg or LocalizerConfig(res=RES, latent_dim=ae_cfg.latent_dim)
+    tcfg = tcfg or PCNTrainConfig()
+    epochs = max(1, int(round(tcfg.epochs * epochs_scale)))
+    geo_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": False})
+    aw_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": True})
+    torch.manual_seed(seed)
+    ae = PartAutoencoder(ae_cfg).to(device)
+    loc_geo = Localizer(geo_cfg).to(device)
+    loc_aw = Localizer(aw_cfg).to(device)
+    # Separate optimisers, each over its own module's parameters only.
+    opts = {"ae": torch.optim.Adam(ae.parameters(), tcfg.lr_ae, weight_decay=tcfg.weight_decay),
+            "geo": torch.optim.Adam(loc_geo.parameters(), tcfg.lr_loc),
+            "aw": torch.optim.Adam(loc_aw.parameters(), tcfg.lr_loc)}
+    e_joint = max(1, int(math.ceil(epochs * (1 - tcfg.loc_only_frac))))
+    e_tf = int(epochs * tcfg.teacher_forcing_frac)
+    full_cfg = {"ae": ae_cfg.to_dict(), "loc": loc_cfg.to_dict(), "train": tcfg.to_dict(),
+                "epochs": epochs, "seed": seed, "n_train": int(len(data.train))}
+    ckpt_path = run_dir / "ckpt" / "pcn.pt"
+    log = JsonlLog(run_dir / "logs" / "pcn.jsonl")
+    start = 0
+    state = _load_ckpt(ckpt_path, full_cfg)
+    if state is not None:
+        ae.load_state_dict(state["ae"])
+        loc_geo.load_state_dict(state["geo"])
+        loc_aw.load_state_dict(state["aw"])
+        for k, o in opts.items():
+            o.load_state_dict(state["opt_" + k])
+        start = int(state["epoch"])
+        print(f"[pcn] resuming at epoch {start}/{epochs}")
+
+    def lr_factor(e: int) -> float:  # cosine decay within each phase
+        if e < e_joint:
+            return 0.5 * (1 + math.cos(math.pi * e / e_joint)) * 0.95 + 0.05
+        n = max(1, epochs - e_joint)
+        return 0.5 * (1 + math.cos(math.pi * (e - e_joint) / n)) * 0.95 + 0.05
+
+    for epoch in range(start, epochs):
+        t0 = time.time()
+        joint = epoch < e_joint
+        teacher = epoch < e_tf
+        f = lr_factor(epoch)
+        opts["ae"].param_groups[0]["lr"] = tcfg.lr_ae * f
+        for k in ("geo", "aw"):
+            opts[k].param_groups[0]["lr"] = tcfg.lr_loc * f
+        sums: dict[str, float] = {}
+        batches = _batches(data.train, tcfg.batch_size, seed, epoch)
+        bar = tqdm(batches, desc=f"pcn {epoch + 1}/{epochs}", leave=False, disable=not progress)
+        for i in bar:
+            if len(i) < 2:
+                continue  # batch norm needs two samples
+            vol = data.part32[i].float().to(device)
+            placed_gt = data.placed32[i].float().to(device)
+            s, t = data.scale[i].to(device), data.translation[i].to(device)
+            # y in eval mode (running BN stats), exactly as it is computed at suggestion time;
+            # detached: the localisation loss does not reshape the shared encoder.
+            ae.eval()
+            with torch.no_grad():
+                y = ae.encode(data.others32[i].float().to(device))
+            ae.train(joint)
+            loc_geo.train()
+            loc_aw.train()
+            with torch.set_grad_enabled(joint):
+                logits, _ = ae(vol)
+            loc_in = vol if teacher else torch.sigmoid(logits).detach()
+            lg = pcn_losses(logits, vol, placed_gt, *loc_geo(loc_in), s, t, tcfg.recon_loss)
+            la = pcn_losses(logits, vol, placed_gt, *loc_aw(loc_in, y), s, t, tcfg.recon_loss)
+            loss = lg["recon"] + sum(lg[k] + la[k] for k in ("placed", "scale", "translation"))
+            for o in opts.values():
+                o.zero_grad(set_to_none=True)
+            loss.backward()
+            if joint:
+                opts["ae"].step()
+            opts["geo"].step()
+            opts["aw"].step()
+            rec = {"loss": loss.item(), "recon": lg["recon"].item(),
+                   "geo_t": lg["translation"].item(), "aw_t": la["translation"].item(),
+                   "geo_s": lg["scale"].item(), "aw_s": la["scale"].item()}
+            for k, v in rec.items():
+                sums[k] = sums.get(k, 0.0) + v * len(i)
+            if progress:
+                bar.set_postfix(loss=f"{rec['loss']:.4f}", t=f"{rec['aw_t']:.3f}")
+        n = max(1, len(data.train))
+        entry = {"epoch": epoch + 1, "seconds": time.time() - t0, "joint": joint,
+                 "teacher_forcing": teacher, **{k: v / n for k, v in sums.items()}}
+        if eval_every and ((epoch + 1) % eval_every == 0 or epoch + 1 == epochs):
+            entry["test"] = evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device)
+        log.write(**entry)
+        if progress:
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
+                              for k, v in entry.items() if k != "test"}),
+                  entry.get("test", ""), flush=True)
+        _save_ckpt(ckpt_path, {"epoch": epoch + 1, "config": json.dumps(full_cfg, sort_keys=True),
+                               "ae": ae.state_dict(), "geo": loc_geo.state_dict(),
+                               "aw": loc_aw.state_dict(),
+                               **{"opt_" + k: o.state_dict() for k, o in opts.items()}})
+    metrics = evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device)
+    wdir = run_dir / "weights"
+    weights.save_module(wdir, "pcn", ae.cpu(), ae_cfg, {"train": full_cfg})
+    weights.save_module(wdir, "localizer", loc_aw.cpu(), aw_cfg, {"train": full_cfg})
+    weights.save_module(wdir, "localizer_geometry_only", loc_geo.cpu(), geo_cfg,
+                        {"train": full_cfg})
+    _update_metrics(run_dir, "pcn", metrics)
+    return metrics
+
+
+# ----------------------------------------------------------------------------- decoder stage
+def _part_latents(ae, data: PartData, device, bs: int = 128) -> torch.Tensor:
+    ae.eval()
+    out = []
+    with torch.no_grad():
+        for a in range(0, data.part32.shape[0], bs):
+            out.append(ae.encode(data.part32[a:a + bs].float().to(device)).cpu())
+    return torch.cat(out)
+
+
+def _coarse_targets(data: PartData, res: int) -> torch.Tensor:
+    """Occupancy [P, res^3] (bool) at the voxel centres of a coarse res^3 grid (>= 0.5 pooled)."""
+    if res == RES:
+        return binarize(data.part32.float()).reshape(data.part32.shape[0], -1)
+    k = RES // res
+    return binarize(F.avg_pool3d(data.part32.float(), k)).reshape(data.part32.shape[0], -1)
+
+
+@torch.no_grad()
+def evaluate_decoder(dec, z: torch.Tensor, data: PartData, idx: np.ndarray, device,
+                     chunk: int = 65536) -> float:
+    """Mean IoU of the decoder at the 64^3 voxel centres (threshold 0.5) vs the GT part grid."""
+    dec.eval()
+    pts = frames.grid_centres(data.res64).to(device)
+    ious = []
+    for p in idx:
+        gt = torch.from_numpy(_unpack(data.part64[p:p + 1], data.res64).reshape(-1))
+        terms = dec.latent_terms(z[p:p + 1].to(device))
+        pred = torch.cat([dec.forward_terms(pts[None, a:a + chunk], terms)[0] >= 0
+                          for a in range(0, pts.shape[0], chunk)]).cpu()
+        ious.append(iou(pred[None], gt[None]))
+    return float(torch.cat(ious).mean())
+
+
+def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = None,
+                  device: str = "cpu", seed: int = 0, epochs_scale: float = 1.0,
+                  cfg: ImplicitConfig | None = None, tcfg: DecoderTrainConfig | None = None,
+                  eval_parts: int = 32, progress: bool = True) -> dict:
+    """Train the implicit decoder on frozen PCN latents, coarse to fine; save; return metrics.
+
+    ``samples``: the dataset's (sample_points float [P, K, 3], sample_occ [P, K]) or None.
+    ``eval_parts``: test parts (seeded choice) for the dense 64^3 IoU; 0 = all test parts.
+    """
+    run_dir = Path(run_dir)
+    ae = weights.load_module(run_dir / "weights", "pcn", PartAutoencoder, AutoencoderConfig,
+                             device=device)
+    z_all = _part_latents(ae, data, device)
+    tcfg = tcfg or DecoderTrainConfig()
+    cfg = cfg or ImplicitConfig(latent_dim=ae.cfg.latent_dim)
+    epochs = max(1, int(round(tcfg.epochs * epochs_scale)))
+    e16 = int(epochs * tcfg.frac_16)
+    e32 = e16 + int(epochs * tcfg.frac_32)
+    torch.manual_seed(seed)
+    dec = ImplicitDecoder(cfg).to(device)
+    opt = torch.optim.Adam(dec.parameters(), tcfg.lr)
+    full_cfg = {"dec": cfg.to_dict(), "train": tcfg.to_dict(), "epochs": epochs, "seed": seed,
+                "n_train": int(len(data.train))}
+    ckpt_path = run_dir / "ckpt" / "decoder.pt"
+    log = JsonlLog(run_dir / "logs" / "decoder.jsonl")
+    start = 0
+    state = _load_ckpt(ckpt_path, full_cfg)
+    if state is not None:
+        dec.load_state_dict(state["dec"])
+        opt.load_state_dict(state["opt"])
+        start = int(state["epoch"])
+        print(f"[decoder] resuming at epoch {start}/{epochs}")
+    coarse = {16: (frames.grid_centres(16), _coarse_targets(data, 16)),
+              32: (frames.grid_centres(32), _coarse_targets(data, 32))}
+    fine_pts = frames.grid_centres(data.res64)
+    if samples is not None:
+        s_pts = torch.as_tensor(np.asarray(samples[0], np.float32))
+        s_occ = torch.as_tensor(np.asarray(samples[1]).astype(np.float32))
+    rng = np.random.default_rng(seed)
+    erng = np.random.default_rng([seed, 1])
+    eval_idx = data.test if not eval_parts or eval_parts >= len(data.test) else np.sort(
+        erng.choice(data.test, eval_parts, replace=False))
+    m = tcfg.points_per_part
+    for epoch in range(start, epochs):
+        t0 = time.time()
+        phase = 16 if epoch < e16 else 32 if epoch < e32 else 64
+        f = 0.5 * (1 + math.cos(math.pi * epoch / epochs)) * 0.95 + 0.05
+        opt.param_groups[0]["lr"] = tcfg.lr * f
+        rng = np.random.default_rng([seed, epoch])
+        dec.train()
+        tot, cnt = 0.0, 0
+        batches = _batches(data.train, tcfg.batch_size, seed, epoch)
+        bar = tqdm(batches, desc=f"decoder {epoch + 1}/{epochs} @{phase}", leave=False,
+                   disable=not progress)
+        for i in bar:
+            b = len(i)
+            if phase in coarse:
+                cp, co = coarse[phase]
+                sel = torch.from_numpy(rng.integers(0, cp.shape[0], (b, m)))
+                pts = cp[sel]
+                occ = co[torch.from_numpy(i)[:, None], sel].float()
+            else:
+                # half: 64^3 voxel centres of the GT grid; half: the dataset's near-surface and
+                # uniform samples (or more voxel centres if the dataset has none)
+                m_s = m // 2 if samples is not None else 0
+                g = torch.from_numpy(_unpack(data.part64[i], data.res64).reshape(b, -1))
+                sel = torch.from_numpy(rng.integers(0, fine_pts.shape[0], (b, m - m_s)))
+                pts = fine_pts[sel]
+                occ = g[torch.arange(b)[:, None], sel].float()
+                if m_s:
+                    k = torch.from_numpy(rng.integers(0, s_pts.shape[1], (b, m_s)))
+                    ti = torch.from_numpy(i)[:, None]
+                    pts = torch.cat([pts, s_pts[ti, k]], 1)
+                    occ = torch.cat([occ, s_occ[ti, k]], 1)
+            logits = dec(pts.to(device), z_all[i].to(device))
+            loss = F.binary_cross_entropy_with_logits(logits, occ.to(device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += loss.item() * b
+            cnt += b
+            if progress:
+                bar.set_postfix(loss=f"{loss.item():.4f}")
+        entry = {"epoch": epoch + 1, "phase": phase, "seconds": time.time() - t0,
+                 "loss": tot / max(1, cnt)}
+        log.write(**entry)
+        if progress:
+            print(json.dumps(entry), flush=True)
+        _save_ckpt(ckpt_path, {"epoch": epoch + 1, "config": json.dumps(full_cfg, sort_keys=True),
+                               "dec": dec.state_dict(), "opt": opt.state_dict()})
+    t0 = time.time()
+    metrics = {"decoder_iou": evaluate_decoder(dec, z_all, data, eval_idx, device),
+               "decoder_iou_parts": int(len(eval_idx))}
+    metrics["decoder_eval_seconds"] = time.time() - t0
+    log.write(test=metrics)
+    weights.save_module(run_dir / "weights", "decoder", dec.cpu(), cfg, {"train": full_cfg})
+    _update_metrics(run_dir, "decoder", metrics)
+    return metrics
