@@ -103,7 +103,8 @@ class CDDPM(PSNBase):
         self.ema = copy.deepcopy(self.denoiser)
         for p in self.ema.parameters():
             p.requires_grad_(False)
-        self.register_buffer("alpha_bar", cosine_alpha_bar(config.timesteps))
+        # recomputed, not saved: weights are stored as fp16, which would round alpha_bar near 0/1
+        self.register_buffer("alpha_bar", cosine_alpha_bar(config.timesteps), persistent=False)
         self.register_buffer("ema_steps", torch.zeros((), dtype=torch.long))
 
     def trainable_parameters(self):

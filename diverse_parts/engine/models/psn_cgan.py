@@ -68,7 +68,8 @@ class CGAN(PSNBase):
         opt_g.zero_grad(set_to_none=True)
         g_loss.backward()  # also fills D grads; zeroed at D's next step, never applied
         opt_g.step()
-        return {"loss": float(g_loss + d_loss), "g_loss": float(g_loss), "d_loss": float(d_loss)}
+        g, d = float(g_loss.detach()), float(d_loss.detach())
+        return {"loss": g + d, "g_loss": g, "d_loss": d}
 
     @torch.no_grad()
     def sample(self, y: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:

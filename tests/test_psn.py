@@ -1,0 +1,190 @@
+"""Part suggestion networks: training, sampling, determinism; classifier; train_psn pipeline."""
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from diverse_parts.engine import weights
+from diverse_parts.engine.models.classifier import ClassifierConfig, LabelClassifier
+from diverse_parts.engine.models.psn import KINDS, make_config, make_psn
+from weights_tools.train_psn import fit, psn_metrics, train_psn
+
+D = 128
+SMALL = {"mdn": {"hidden": 64}, "cgan": {"hidden": 64}, "cimle": {"hidden": 64},
+         "cddpm": {"hidden": 192, "emb_dim": 64, "blocks": 2, "sample_steps": 10, "ema_decay": 0.9}}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # tiny MLPs: one thread is as fast and does not fight the other work on a 2-core machine
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def toy(n=256, modes=3, seed=0):
+    """y random; z = one of `modes` fixed latents (chosen at random) shifted by a function of y:
+    a multimodal conditional target."""
+    g = torch.Generator().manual_seed(seed)
+    y = torch.rand(n, D, generator=g)
+    centres = 0.2 + 0.6 * torch.rand(modes, D, generator=g)
+    k = torch.randint(0, modes, (n,), generator=g)
+    z = centres[k] + 0.2 * (y - 0.5)
+    return y, z
+
+
+@pytest.mark.parametrize("kind", ["mdn", "cimle", "cddpm"])
+def test_psn_trains(kind):
+    y, z = toy()
+    cfg = make_config(kind, **SMALL[kind])
+    m = make_psn(kind, cfg)
+    m.set_condition_stats(y)
+    before = psn_metrics(m, y, z, k=4)["min_of_k_dist"]
+    epochs = {"mdn": 20, "cimle": 20, "cddpm": 60}[kind]
+    lr = {"mdn": 1e-3, "cimle": 1e-3, "cddpm": 2e-3}[kind]
+    recs = fit(m, y, z, epochs, 64, lr, seed=0)
+    after = psn_metrics(m, y, z, k=4)["min_of_k_dist"]
+    assert recs[-1]["loss"] < recs[0]["loss"]
+    assert after < 0.8 * before, (before, after)
+
+
+def test_cgan_trains():
+    """Adversarial losses need not fall, and matching the data's spread first moves samples away
+    from the mean (min-of-k distance rises); its samples' spread stays too low (the mode
+    collapse the paper reports). Check the generated latents move onto the data's mean."""
+    y, z = toy(1024)
+    cfg = make_config("cgan", hidden=128, lr=2e-4, lr_d=2e-4)
+    m = make_psn("cgan", cfg)
+    m.set_condition_stats(y)
+
+    def marginal_error():
+        s = m.sample(y, 1, torch.Generator().manual_seed(0))[:, 0]
+        return float((s.mean(0) - z.mean(0)).abs().mean())
+
+    before = marginal_error()
+    recs = fit(m, y, z, 30, 64, cfg.lr, seed=0)
+    assert all(np.isfinite(r["g_loss"]) and np.isfinite(r["d_loss"]) for r in recs)
+    assert marginal_error() < 0.75 * before
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("n", [1, 4, 7])
+def test_sample_shape_distinct_and_seeded(kind, n):
+    m = make_psn(kind, make_config(kind, **SMALL[kind]))
+    if kind == "cddpm":  # zero-initialised output layer: give the untrained denoiser some weights
+        torch.nn.init.normal_(m.ema.out[-1].weight, std=0.05)
+    y = torch.rand(3, D)
+    a = m.sample(y, n, torch.Generator().manual_seed(1))
+    b = m.sample(y, n, torch.Generator().manual_seed(1))
+    c = m.sample(y, n, torch.Generator().manual_seed(2))
+    assert a.shape == (3, n, D)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    if n > 1:
+        d = torch.cdist(a, a) + torch.eye(n) * 1e3
+        assert d.min() > 1e-4  # n distinct suggestions per condition
+
+
+def test_cimle_picks_nearest():
+    m = make_psn("cimle", make_config("cimle", hidden=32, samples=6))
+    y, z = torch.rand(5, D), torch.rand(5, D)
+    noise = torch.randn(5, 6, m.config.noise_dim)
+    fake, idx = m.nearest(y, z, noise)
+    brute = torch.tensor([min(range(6), key=lambda j: float((fake[i, j] - z[i]).norm())) for i in range(5)])
+    assert torch.equal(idx, brute)
+    loss = m.loss(y, z, noise=noise)["loss"]
+    assert torch.allclose(loss, ((fake[torch.arange(5), idx] - z) ** 2).mean())
+    # any other choice would be further away
+    assert loss <= ((fake - z[:, None]) ** 2).mean((0, 2)).min() + 1e-6
+
+
+def test_mdn_weights_get_gradient_and_sampling_follows_weights():
+    m = make_psn("mdn", make_config("mdn", hidden=32))
+    h = m.config.components
+    y, z = toy(64)
+    m.loss(y, z)["loss"].backward()
+    last = m.net[-1]
+    assert last.weight.grad[:h].abs().sum() > 0 and last.bias.grad[:h].abs().sum() > 0
+    # fix the mixture: weights (.6, .3, .1, 0), component j has mean j/4, tiny std
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+        last.bias[:h] = torch.log(torch.tensor([0.6, 0.3, 0.1, 1e-9]))
+        last.bias[h:h + h * D] = (torch.arange(h).float() / 4).repeat_interleave(D)
+        last.bias[h + h * D:] = -20.0  # log-std at its floor
+    s = m.sample(torch.rand(2, D), 4000, torch.Generator().manual_seed(0))
+    comp = (s.mean(-1) * 4).round().long()
+    freq = torch.bincount(comp.flatten(), minlength=h).float() / comp.numel()
+    assert torch.allclose(freq, torch.tensor([0.6, 0.3, 0.1, 0.0]), atol=0.03)
+    # the likelihood really mixes: a point at component 1's mean gets log(0.3) + its density
+    lp = m.log_prob(torch.rand(1, D), torch.full((1, D), 0.25))
+    _, _, log_std = m.mixture(torch.rand(1, D))
+    expect = np.log(0.3) - float(log_std[0, 1].sum()) - 0.5 * D * np.log(2 * np.pi)
+    assert abs(float(lp) - expect) < 1e-2 * abs(expect)
+
+
+def test_classifier_separable():
+    g = torch.Generator().manual_seed(0)
+    centres = torch.rand(4, D, generator=g)
+    lab = torch.randint(0, 4, (400,), generator=g)
+    z = (centres[lab] + 0.1 * torch.randn(400, D, generator=g)).clamp(0, 1)
+    clf = LabelClassifier(ClassifierConfig(num_labels=4, hidden=64))
+    fit(clf, z[:300], lab[:300], 20, 64, 1e-3)
+    assert float((clf.predict(z[300:]) == lab[300:]).float().mean()) >= 0.9
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_save_load_roundtrip(kind, tmp_path):
+    m = make_psn(kind, make_config(kind, **SMALL[kind]))
+    m.set_condition_stats(torch.rand(32, D))
+    weights.save_module(tmp_path, f"psn_{kind}", m, m.config)
+    m2 = weights.load_module(tmp_path, f"psn_{kind}")
+    assert type(m2) is type(m) and m2.config == m.config
+    assert torch.allclose(m2.y_std, m.y_std, rtol=1e-3)
+    if kind == "cddpm":
+        assert any(k.startswith("ema.") for k in m2.state_dict())
+        assert torch.allclose(m2.alpha_bar, m.alpha_bar)  # recomputed in fp32, not stored in fp16
+    y = torch.rand(2, D)
+    a = m.sample(y, 3, torch.Generator().manual_seed(0))
+    b = m2.sample(y, 3, torch.Generator().manual_seed(0))
+    assert (a - b).abs().max() < 0.05  # fp16 storage
+
+
+def _fake_dataset(shapes=6, seed=0):
+    """64^3 dataset double (CONVENTIONS.md layout): parts are random boxes, labels = local index."""
+    rng = np.random.default_rng(seed)
+    counts = [4 if i % 2 else 3 for i in range(shapes)]
+    P, R = sum(counts), 64
+    placed = np.zeros((P, R, R, R), bool)
+    part = np.zeros((P, R, R, R), bool)
+    for p in range(P):
+        lo = rng.integers(0, 40, 3)
+        sz = rng.integers(8, 24, 3)
+        placed[p, lo[0]:lo[0] + sz[0], lo[1]:lo[1] + sz[1], lo[2]:lo[2] + sz[2]] = True
+        part[p, :sz[0] * 2, :sz[1] * 2, :sz[2] * 2] = True
+    ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    parts = {"label": np.concatenate([np.arange(c) for c in counts]).astype(np.int16),
+             "placed_grid": np.packbits(placed.reshape(P, -1), axis=1),
+             "part_grid": np.packbits(part.reshape(P, -1), axis=1)}
+    meta = {"resolution": R, "labels": ["a", "b", "c", "d"], "hash": "x",
+            "split": {"train": list(range(shapes - 2)), "test": [shapes - 2, shapes - 1]}}
+    return SimpleNamespace(meta=meta, parts=parts, shapes={"part_ptr": ptr})
+
+
+def test_train_psn_pipeline_and_resume(tmp_path):
+    ds = _fake_dataset()
+    w = torch.randn(32 ** 3, D, generator=torch.Generator().manual_seed(0)) / 40
+    encode = lambda v: torch.sigmoid(v.flatten(1) @ w)  # noqa: E731 - a fixed random "encoder"
+    cfgs = {k: dict(SMALL[k], epochs=3) for k in KINDS}
+    res = train_psn(tmp_path, ds, list(KINDS), "cpu", 0, 1.0, encode=encode, configs=cfgs)
+    for k in KINDS:
+        assert (tmp_path / "weights" / f"psn_{k}.safetensors").is_file()
+        lines = (tmp_path / "logs" / f"psn_{k}.jsonl").read_text().splitlines()
+        assert len(lines) == 3 and "loss" in json.loads(lines[0])
+        assert res[k]["train_s"] > 0 and np.isfinite(res[k]["min_of_k_dist"])
+    assert "nll" in res["mdn"] and 0.0 <= res["label_accuracy"] <= 1.0
+    assert res["train_pairs"] == 2 * 9 + 2 * 28 and res["test_pairs"] == 9 + 28
+    again = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, configs=cfgs)
+    assert again["cimle"]["skipped"] and again["cimle"]["min_of_k_dist"] == res["cimle"]["min_of_k_dist"]

@@ -1,0 +1,282 @@
+"""Train the part suggestion networks and the label classifier on frozen PCN codes.
+
+Every assembly volume and every part is encoded ONCE with the frozen PCN encoder (cached in
+``run_dir/cache/psn_codes.safetensors``); the PSNs are then small MLPs trained on (y, z) tensors.
+Models are saved with ``diverse_parts.engine.weights.save_module`` to ``run_dir/weights``
+(``psn_<kind>``, ``label_classifier``); a kind already saved is skipped unless ``overwrite``.
+Losses go to ``run_dir/logs/psn_<kind>.jsonl`` (one JSON line per epoch).
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from diverse_parts.engine import weights
+from diverse_parts.engine.models.classifier import ClassifierConfig, LabelClassifier
+from diverse_parts.engine.models.psn import KINDS, PSNBase, make_config, make_psn
+
+from .pairs import Pairs, _get, assembly_volumes, make_pairs, part_grids, split_shape_indices
+
+Encode = Callable[[torch.Tensor], torch.Tensor]  # vol32 [B, 1, 32, 32, 32] -> z [B, 128]
+
+EVAL_K = 8          # suggestions per test assembly for min-of-k / diversity metrics
+EVAL_PAIRS = 512    # test pairs used for the sampling metrics (cDDPM sampling is the slow one)
+
+
+# ----------------------------------------------------------------------------- encoding
+def load_encoder(run_dir: Path, device: str = "cpu", names: tuple[str, ...] = ("pcn", "pcn_ae")) -> Encode:
+    """The frozen PCN part encoder of a run (the first of ``names`` saved in
+    ``run_dir/weights``), as ``encode(vol32) -> z``."""
+    wdir = Path(run_dir) / "weights"
+    name = next((n for n in names if (wdir / f"{n}.json").is_file()), None)
+    if name is None:
+        raise FileNotFoundError(f"no PCN encoder ({', '.join(names)}) in {wdir}: train the pcn stage first")
+    ae = weights.load_module(wdir, name, device=device).eval()
+
+    @torch.no_grad()
+    def encode(vol: torch.Tensor) -> torch.Tensor:
+        return ae.encode(vol.to(device))
+
+    return encode
+
+
+def _batches(n: int, size: int) -> Iterable[np.ndarray]:
+    for s in range(0, n, size):
+        yield np.arange(s, min(n, s + size))
+
+
+@torch.no_grad()
+def encode_grids(encode: Encode, grids_of: Callable[[np.ndarray], np.ndarray], n: int,
+                 batch: int = 64, desc: str = "encode") -> torch.Tensor:
+    """Encode n 64^3 bool grids (fetched batch by batch: they do not all fit in memory)."""
+    from diverse_parts.engine.models.pcn import prepare_volume
+
+    out = []
+    for idx in tqdm(list(_batches(n, batch)), desc=desc, leave=False):
+        out.append(encode(prepare_volume(grids_of(idx))).float().cpu())
+    return torch.cat(out) if out else torch.zeros(0, 128)
+
+
+def encode_dataset(dataset, encode: Encode, seed: int, cache: Path | None = None,
+                   max_pairs_per_shape: int | None = None) -> dict:
+    """Codes of every part (z) and of every train/test pair's assembly (y)."""
+    train, test = (make_pairs(dataset, s, seed, max_pairs_per_shape) for s in ("train", "test"))
+    key = f"{getattr(dataset, 'meta', {}).get('hash', '')}:{seed}:{max_pairs_per_shape}"
+    if cache is not None and cache.is_file():
+        from safetensors import safe_open
+        from safetensors.torch import load_file
+
+        with safe_open(str(cache), "pt") as f:
+            ok = (f.metadata() or {}).get("key") == key
+        if ok:
+            t = load_file(str(cache))
+            return {"train": train, "test": test, "z_parts": t["z_parts"], "y_train": t["y_train"],
+                    "y_test": t["y_test"]}
+    n_parts = len(_get(dataset, "parts", "label"))
+    z_parts = encode_grids(encode, lambda i: part_grids(dataset, i), n_parts, desc="encode parts")
+    y_train = encode_grids(encode, lambda i: assembly_volumes(dataset, train, i), len(train),
+                           desc="encode train assemblies")
+    y_test = encode_grids(encode, lambda i: assembly_volumes(dataset, test, i), len(test),
+                          desc="encode test assemblies")
+    if cache is not None:
+        from safetensors.torch import save_file
+
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        save_file({"z_parts": z_parts.contiguous(), "y_train": y_train.contiguous(),
+                   "y_test": y_test.contiguous()}, str(cache), metadata={"key": key})
+    return {"train": train, "test": test, "z_parts": z_parts, "y_train": y_train, "y_test": y_test}
+
+
+# ----------------------------------------------------------------------------- fitting
+def _cosine(opt: torch.optim.Optimizer, total: int, floor: float = 0.1):
+    # cosine decay to 10 % of the base lr: a fixed schedule, independent of the epoch count
+    return torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / max(1, total)))))
+
+
+def fit(model: torch.nn.Module, y: torch.Tensor, z: torch.Tensor, epochs: int, batch_size: int,
+        lr: float, seed: int = 0, log_path: Path | None = None, desc: str = "",
+        weight_decay: float = 0.0, eval_fn: Callable[[], dict] | None = None,
+        eval_every: int = 0) -> list[dict]:
+    """Train any PSN (or the classifier, with ``z`` = integer labels) on cached tensors.
+
+    Handles each kind: the cGAN alternates its two optimisers through ``train_step``; the
+    cDDPM optimises only its online denoiser and updates its EMA after each step; every other
+    model minimises ``loss(y, z)["loss"]``. Returns the per-epoch log records.
+    """
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    if isinstance(model, PSNBase):
+        model.set_condition_stats(y)
+    model.train()
+    n = y.shape[0]
+    steps_per_epoch = max(1, math.ceil(n / batch_size))
+    total = epochs * steps_per_epoch
+    is_gan = hasattr(model, "train_step")
+    if is_gan:
+        opts = list(model.make_optimizers())
+        scheds = [_cosine(o, total) for o in opts]
+    else:
+        params = model.trainable_parameters() if hasattr(model, "trainable_parameters") else model.parameters()
+        opts = [torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)]
+        scheds = [_cosine(opts[0], total)]
+    log_f = None
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        log_f = open(log_path, "w")
+    records = []
+    try:
+        bar = tqdm(range(epochs), desc=desc, leave=False)
+        for ep in bar:
+            perm = torch.randperm(n, generator=g)
+            sums: dict[str, float] = {}
+            for s in range(steps_per_epoch):
+                idx = perm[s * batch_size:(s + 1) * batch_size]
+                yb, zb = y[idx], z[idx]
+                if is_gan:
+                    out = model.train_step(yb, zb, *opts)
+                else:
+                    res = model.loss(yb, zb)
+                    opts[0].zero_grad(set_to_none=True)
+                    res["loss"].backward()
+                    opts[0].step()
+                    if hasattr(model, "update_ema"):
+                        model.update_ema()
+                    out = {k: float(v.detach()) for k, v in res.items()}
+                for sc in scheds:
+                    sc.step()
+                for k, v in out.items():
+                    sums[k] = sums.get(k, 0.0) + v
+            rec = {"epoch": ep, **{k: v / steps_per_epoch for k, v in sums.items()}}
+            if eval_fn is not None and eval_every and ((ep + 1) % eval_every == 0 or ep == epochs - 1):
+                model.eval()
+                rec.update({f"test_{k}": v for k, v in eval_fn().items()})
+                model.train()
+            records.append(rec)
+            bar.set_postfix(loss=f"{rec['loss']:.4f}")
+            if log_f is not None:
+                log_f.write(json.dumps(rec) + "\n")
+                log_f.flush()
+    finally:
+        if log_f is not None:
+            log_f.close()
+    model.eval()
+    return records
+
+
+# ----------------------------------------------------------------------------- metrics
+@torch.no_grad()
+def psn_metrics(model: PSNBase, y: torch.Tensor, z: torch.Tensor, k: int = EVAL_K, seed: int = 0,
+                max_pairs: int = EVAL_PAIRS, batch: int = 256) -> dict:
+    """Sampling metrics on held-out pairs: mean min-of-k Euclidean distance of k suggestions to
+    the target (fidelity/coverage of the real part), mean pairwise distance among the k
+    suggestions (diversity), and for the MDN the test NLL."""
+    model.eval()
+    g = torch.Generator().manual_seed(seed)
+    m = min(max_pairs, y.shape[0])
+    y, z = y[:m], z[:m]  # pairs are in a seeded random order already
+    mins, pair = [], []
+    for s in range(0, m, batch):
+        smp = model.sample(y[s:s + batch], k, generator=g)
+        mins.append((smp - z[s:s + batch, None]).norm(dim=-1).min(1).values)
+        d = torch.cdist(smp, smp)
+        pair.append(d.sum((1, 2)) / (k * (k - 1)))
+    out = {"min_of_k_dist": float(torch.cat(mins).mean()), "pairwise_dist": float(torch.cat(pair).mean()),
+           "k": k, "pairs": m}
+    if hasattr(model, "log_prob"):
+        out["nll"] = float(-torch.cat([model.log_prob(y[s:s + batch], z[s:s + batch])
+                                       for s in range(0, m, batch)]).mean())
+    return out
+
+
+# ----------------------------------------------------------------------------- entry point
+def _split_parts(dataset, split: str) -> np.ndarray:
+    ptr = np.asarray(_get(dataset, "shapes", "part_ptr"))
+    return np.concatenate([np.arange(ptr[s], ptr[s + 1]) for s in split_shape_indices(dataset, split)])
+
+
+def train_classifier(codes: dict, dataset, seed: int, epochs_scale: float, log_path: Path | None,
+                     config: ClassifierConfig | None = None) -> tuple[LabelClassifier, dict]:
+    labels = torch.as_tensor(np.asarray(_get(dataset, "parts", "label"), dtype=np.int64))
+    names = tuple((getattr(dataset, "meta", {}) or {}).get("labels", ()))
+    num = max(len(names), int(labels.max()) + 1)
+    cfg = config or ClassifierConfig(num_labels=num, labels=names)
+    tr, te = _split_parts(dataset, "train"), _split_parts(dataset, "test")
+    z = codes["z_parts"]
+    clf = LabelClassifier(cfg)
+    epochs = max(1, round(cfg.epochs * epochs_scale))
+    t0 = time.perf_counter()
+    fit(clf, z[tr], labels[tr], epochs, cfg.batch_size, cfg.lr, seed, log_path, "classifier",
+        cfg.weight_decay)
+    acc = float((clf.predict(z[te]) == labels[te]).float().mean()) if len(te) else float("nan")
+    return clf, {"label_accuracy": acc, "train_s": time.perf_counter() - t0, "epochs": epochs,
+                 "test_parts": int(len(te))}
+
+
+def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", seed: int = 0,
+              epochs_scale: float = 1.0, encode: Encode | None = None, overwrite: bool = False,
+              max_pairs_per_shape: int | None = None, configs: dict[str, dict] | None = None,
+              classifier: bool = True) -> dict:
+    """Train the requested PSN kinds (and the label classifier) for one dataset/category.
+
+    ``encode`` defaults to the run's frozen PCN encoder (``run_dir/weights/pcn_ae``).
+    ``configs`` overrides config fields per kind (e.g. ``{"cddpm": {"epochs": 500}}``).
+    Returns ``{kind: {"train_s", "epochs", "pairs", test metrics...}, "classifier": {...}}``.
+    Training runs on ``device``; the cached codes and the saved weights are on the CPU.
+    """
+    run_dir = Path(run_dir)
+    wdir, ldir = run_dir / "weights", run_dir / "logs"
+    bad = [k for k in kinds if k not in KINDS]
+    if bad:
+        raise ValueError(f"unknown PSN kinds {bad}; known {KINDS}")
+    if encode is None:
+        encode = load_encoder(run_dir, device)
+    t0 = time.perf_counter()
+    codes = encode_dataset(dataset, encode, seed, run_dir / "cache" / "psn_codes.safetensors",
+                           max_pairs_per_shape)
+    results: dict = {"encode_s": time.perf_counter() - t0, "train_pairs": len(codes["train"]),
+                     "test_pairs": len(codes["test"])}
+    zp = codes["z_parts"]
+    dev = torch.device(device)
+    y_tr = codes["y_train"].to(dev)
+    z_tr = zp[torch.as_tensor(codes["train"].target_part)].to(dev)
+    y_te = codes["y_test"]
+    z_te = zp[torch.as_tensor(codes["test"].target_part)]
+    for i, kind in enumerate(kinds):
+        name = f"psn_{kind}"
+        if not overwrite and (wdir / f"{name}.json").is_file() and (wdir / f"{name}.safetensors").is_file():
+            rec = json.loads((wdir / f"{name}.json").read_text())
+            results[kind] = {**rec.get("extra", {}), "skipped": True}
+            continue
+        cfg = make_config(kind, **(configs or {}).get(kind, {}))
+        model = make_psn(kind, cfg).to(dev)
+        epochs = max(1, round(cfg.epochs * epochs_scale))
+        t1 = time.perf_counter()
+        fit(model, y_tr, z_tr, epochs, cfg.batch_size, cfg.lr, seed + i, ldir / f"{name}.jsonl",
+            kind, cfg.weight_decay)
+        train_s = time.perf_counter() - t1
+        model = model.cpu()
+        t2 = time.perf_counter()
+        metrics = psn_metrics(model, y_te, z_te, seed=seed)
+        metrics["sample_s"] = time.perf_counter() - t2
+        info = {"train_s": train_s, "epochs": epochs, "pairs": int(y_tr.shape[0]), **metrics}
+        weights.save_module(wdir, name, model, cfg, extra=info)
+        results[kind] = info
+    if classifier:
+        name = "label_classifier"
+        if not overwrite and (wdir / f"{name}.json").is_file() and (wdir / f"{name}.safetensors").is_file():
+            rec = json.loads((wdir / f"{name}.json").read_text())
+            results["classifier"] = {**rec.get("extra", {}), "skipped": True}
+        else:
+            clf, info = train_classifier(codes, dataset, seed, epochs_scale, ldir / f"{name}.jsonl")
+            weights.save_module(wdir, name, clf, clf.config, extra=info)
+            results["classifier"] = info
+        results["label_accuracy"] = results["classifier"].get("label_accuracy")
+    return results
