@@ -23,7 +23,8 @@ _PALETTE = {
     "arms": (0.95, 0.75, 0.20), "engines": (0.95, 0.75, 0.20),
 }
 
-VIEW_DIR = np.array([1.0, 1.0, -0.8]) / np.linalg.norm([1.0, 1.0, -0.8])  # camera looks along this
+# Default camera direction (looking from front-left-above toward the origin).
+VIEW_DIR = np.array([1.0, 1.0, -0.8]) / np.linalg.norm([1.0, 1.0, -0.8])
 
 
 def label_color(label: str) -> tuple[float, float, float]:
@@ -34,10 +35,10 @@ def label_color(label: str) -> tuple[float, float, float]:
     return colorsys.hsv_to_rgb(h, 0.65, 0.9)
 
 
-def _camera_axes() -> tuple[np.ndarray, np.ndarray]:
-    right = np.cross(VIEW_DIR, [0.0, 0.0, 1.0])
+def _camera_axes(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    right = np.cross(view, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
-    up = np.cross(right, VIEW_DIR)
+    up = np.cross(right, view)
     return right, up
 
 
@@ -48,13 +49,17 @@ def _look_at_quat(direction: np.ndarray):
 
 def render_contact_sheet(shapes: list[list[tuple[np.ndarray, np.ndarray, str]]], out_png: str,
                          cols: int = 4, tile: int = 256, title: str | None = None,
-                         names: list[str] | None = None) -> str:
-    """Render shapes (each a list of (verts, faces, label)) on a grid into ``out_png``."""
+                         names: list[str] | None = None, view_dir=None) -> str:
+    """Render shapes (each a list of (verts, faces, label)) on a grid into ``out_png``.
+
+    ``view_dir``: direction the camera looks along (default ``VIEW_DIR``, from -X -Y +Z).
+    """
     import bpy
 
+    view = VIEW_DIR if view_dir is None else np.asarray(view_dir, float) / np.linalg.norm(view_dir)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
-    right, up = _camera_axes()
+    right, up = _camera_axes(view)
     cols = max(1, min(cols, len(shapes)))
     rows = (len(shapes) + cols - 1) // cols
     cell = 1.0  # world size of a tile
@@ -97,9 +102,9 @@ def render_contact_sheet(shapes: list[list[tuple[np.ndarray, np.ndarray, str]]],
     cam_data.type = "ORTHO"
     cam_data.ortho_scale = max(cols, rows + extra) * cell
     cam = bpy.data.objects.new("cam", cam_data)
-    cam.location = (-VIEW_DIR * 20 + up * extra / 2).tolist()
+    cam.location = (-view * 20 + up * extra / 2).tolist()
     cam.rotation_mode = "QUATERNION"
-    cam.rotation_quaternion = _look_at_quat(VIEW_DIR)
+    cam.rotation_quaternion = _look_at_quat(view)
     cam_data.clip_end = 100
     scene.collection.objects.link(cam)
     scene.camera = cam
@@ -142,8 +147,8 @@ def _text(scene, body: str, loc, right, up, size: float, color) -> None:
 
 
 def render_shapes(shapes: list["Shape"], out_png: str, cols: int = 4, tile: int = 256,
-                  title: str | None = None, show_names: bool = True) -> str:
+                  title: str | None = None, show_names: bool = True, view_dir=None) -> str:
     """Contact sheet of ``weights_tools.shapes.Shape`` objects."""
     data = [[(p.verts, p.faces, p.label) for p in s.parts] for s in shapes]
     return render_contact_sheet(data, out_png, cols=cols, tile=tile, title=title,
-                                names=[s.name for s in shapes] if show_names else None)
+                                names=[s.name for s in shapes] if show_names else None, view_dir=view_dir)

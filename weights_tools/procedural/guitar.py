@@ -48,7 +48,7 @@ def _body_outline(rng, kind: str) -> tuple[np.ndarray, np.ndarray, float, dict]:
         e.append((off, Lb * 0.3, W * 0.52, Lb * 0.3, 0.0))
         hl = rng.uniform(0.12, 0.3) * Lb * (1.6 if kind == "bass" else 1.0)
         hr = hl * rng.uniform(0.55, 1.0)  # treble horn is usually shorter
-        hw = W * rng.uniform(0.07, 0.1)
+        hw = W * rng.uniform(0.05, 0.07)
         e.append(_horn(cen, (-W * rng.uniform(0.3, 0.42), Lb * 0.75 + hl), hw))
         e.append(_horn(cen, (W * rng.uniform(0.3, 0.42), Lb * 0.75 + hr), hw))
         thick = rng.uniform(3.5, 5.0)
@@ -59,7 +59,7 @@ def _body_outline(rng, kind: str) -> tuple[np.ndarray, np.ndarray, float, dict]:
         cen = (0.0, Lb * 0.4)
         e = [(0, Lb * 0.33, W / 2, Lb * 0.33, 0.0),
              (-W * 0.12, Lb * 0.62, W * 0.38, Lb * 0.36, 0.0)]
-        e.append(_horn(cen, (W * rng.uniform(0.2, 0.32), Lb * rng.uniform(0.85, 0.98)), W * 0.13))
+        e.append(_horn(cen, (W * rng.uniform(0.2, 0.32), Lb * rng.uniform(0.85, 0.98)), W * 0.09))
         thick = rng.uniform(4.5, 6.0)
     elif kind == "v":
         Lb = rng.uniform(45, 55)
