@@ -74,3 +74,16 @@ def test_seeded():
     s1, s2 = make_pairs(ds, "train", 3, max_per_shape=5), make_pairs(ds, "train", 3, max_per_shape=5)
     assert len(s1) == 15
     np.testing.assert_array_equal(s1.assembly_mask, s2.assembly_mask)
+
+
+def test_loader_style_dataset():
+    """weights_tools.dataset.Dataset exposes part_ptr/label/resolution and grid methods."""
+    ds, placed, part = fake_dataset()
+    loader = SimpleNamespace(meta={"split": {"train": [0, 1, 2], "test": [3, 4]}}, resolution=R,
+                             part_ptr=ds.shapes["part_ptr"], label=ds.parts["label"],
+                             placed_grids=lambda i: placed[i], part_grids=lambda i: part[i])
+    a, b = make_pairs(ds, "test", 2), make_pairs(loader, "test", 2)
+    np.testing.assert_array_equal(a.target_part, b.target_part)
+    idx = np.arange(len(a))
+    np.testing.assert_array_equal(assembly_volumes(ds, a, idx), assembly_volumes(loader, b, idx))
+    np.testing.assert_array_equal(part_grids(loader, [1, 5]), part[[1, 5]])

@@ -95,27 +95,40 @@ def unpack_grid(packed: np.ndarray, res: int) -> np.ndarray:
 
 
 def _resolution(dataset) -> int:
+    if hasattr(dataset, "resolution"):
+        return int(dataset.resolution)
     meta = getattr(dataset, "meta", {}) or {}
     return int(meta.get("resolution", meta.get("R", 64)))
+
+
+def _grids(dataset, method: str, packed_name: str, parts: np.ndarray) -> np.ndarray:
+    """bool [k, R, R, R] grids of global part indices: the loader's ``placed_grids`` /
+    ``part_grids`` methods (weights_tools.dataset.Dataset), else the bit-packed arrays."""
+    fn = getattr(dataset, method, None)
+    if callable(fn):
+        return np.asarray(fn(np.asarray(parts, np.int64)), dtype=bool)
+    res = _resolution(dataset)
+    packed = _get(dataset, "parts", packed_name)
+    return np.stack([unpack_grid(packed[int(p)], res) for p in parts]) if len(parts) else \
+        np.zeros((0, res, res, res), bool)
 
 
 def assembly_volumes(dataset, pairs: Pairs, idx) -> np.ndarray:
     """Union grids bool [k, R, R, R] of the assemblies ``pairs[idx]``."""
     res = _resolution(dataset)
-    placed = _get(dataset, "parts", "placed_grid")
     idx = np.atleast_1d(np.asarray(idx))
+    members = [pairs.assembly_parts(int(i)) for i in idx]
+    uniq = np.unique(np.concatenate([np.asarray(m, np.int64) for m in members])) if len(idx) else \
+        np.zeros(0, np.int64)
+    grids = _grids(dataset, "placed_grids", "placed_grid", uniq)  # each part unpacked once
+    row = {int(p): r for r, p in enumerate(uniq)}
     out = np.zeros((len(idx), res, res, res), dtype=bool)
-    cache: dict[int, np.ndarray] = {}  # pairs of one shape share parts: unpack each once per call
-    for r, i in enumerate(idx):
-        for p in pairs.assembly_parts(int(i)):
-            if p not in cache:
-                cache[p] = unpack_grid(placed[p], res)
-            out[r] |= cache[p]
+    for r, m in enumerate(members):
+        for p in m:
+            out[r] |= grids[row[p]]  # union (logical OR), never a sum
     return out
 
 
 def part_grids(dataset, part_indices) -> np.ndarray:
     """Normalised part grids bool [k, R, R, R] of global part indices."""
-    res = _resolution(dataset)
-    grids = _get(dataset, "parts", "part_grid")
-    return np.stack([unpack_grid(grids[int(p)], res) for p in np.atleast_1d(part_indices)])
+    return _grids(dataset, "part_grids", "part_grid", np.atleast_1d(np.asarray(part_indices, np.int64)))
