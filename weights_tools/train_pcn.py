@@ -80,7 +80,9 @@ def split_shapes(ds, split: str) -> np.ndarray:
     ids = list(ds.meta["split"][split])
     if all(isinstance(i, (int, np.integer)) for i in ids):
         return np.asarray(ids, dtype=np.int64)
-    pos = {str(n): i for i, n in enumerate(_get(ds, "shapes", "name"))}
+    names = getattr(ds, "names", None)
+    names = names if names is not None else _get(ds, "shapes", "name")
+    pos = {str(n): i for i, n in enumerate(names)}
     return np.asarray([pos[str(i)] for i in ids], dtype=np.int64)
 
 
@@ -98,10 +100,21 @@ class PartData:
     res64: int
 
 
+def _grid_reader(ds, name: str):
+    """``read(a, b) -> bool [b-a, R, R, R]`` for "part_grid"/"placed_grid": through the loader's
+    ``part_grids(idx)``/``placed_grids(idx)`` when it has them, else from the packed array."""
+    method = getattr(ds, {"part_grid": "part_grids", "placed_grid": "placed_grids"}[name], None)
+    res = _grid_res(ds)
+    if callable(method):
+        return lambda a, b: np.asarray(method(np.arange(a, b))).reshape(-1, res, res, res)
+    raw = _get(ds, "parts", name)
+    return lambda a, b: _unpack(raw[a:b], res)
+
+
 def prepare_data(ds, chunk: int = 64) -> PartData:
     res = _grid_res(ds)
-    part_raw = _get(ds, "parts", "part_grid")
-    placed_raw = _get(ds, "parts", "placed_grid")
+    read_part = _grid_reader(ds, "part_grid")
+    read_placed = _grid_reader(ds, "placed_grid")
     part_ptr = np.asarray(_get(ds, "shapes", "part_ptr"), dtype=np.int64)
     n_parts = int(part_ptr[-1])
     part32 = torch.empty(n_parts, 1, RES, RES, RES, dtype=torch.float16)
@@ -110,12 +123,12 @@ def prepare_data(ds, chunk: int = 64) -> PartData:
     part64 = []
     for a in range(0, n_parts, chunk):
         b = min(a + chunk, n_parts)
-        g = _unpack(part_raw[a:b], res)
+        g = read_part(a, b)
         part32[a:b] = prepare_volume(g, RES).half()
-        part64.append(_packed(part_raw[a:b], res))
+        part64.append(_packed(g, res))
     for si in range(len(part_ptr) - 1):  # per shape: placed grids and unions of the others
         a, b = int(part_ptr[si]), int(part_ptr[si + 1])
-        g = _unpack(placed_raw[a:b], res)
+        g = read_placed(a, b)
         placed32[a:b] = prepare_volume(g, RES).half()
         for j in range(b - a):
             others = np.zeros_like(g[0])
