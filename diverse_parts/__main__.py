@@ -11,21 +11,40 @@ def _bench(argv: list[str]) -> int:
                                      description="Engine benchmarks: medians of repeated runs.")
     parser.add_argument("--voxelizer", action="store_true",
                         help="only the voxelizer (50,000 triangles to 64^3)")
-    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--category", default="chair")
+    parser.add_argument("--n", type=int, default=4)
+    parser.add_argument("--resolution", type=int, default=64, choices=(64, 128))
+    parser.add_argument("--models", default="", help="comma-separated PSNs (default: all)")
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="runs per measurement (default 15 voxelizer, 5 suggestions)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     import torch
 
-    from .engine.benchmark import bench_voxelizer
+    from .engine import benchmark
 
-    vox = bench_voxelizer(repeats=args.repeats)
-    result = {"threads": torch.get_num_threads(), "voxelizer": vox}
+    if args.voxelizer:
+        vox = benchmark.bench_voxelizer(repeats=args.repeats or 15)
+        if args.json:
+            print(json.dumps({"threads": torch.get_num_threads(), "voxelizer": vox}))
+        else:
+            print(f"voxelize {vox['triangles']} triangles -> {vox['resolution']}^3: "
+                  f"{vox['median_s'] * 1000:.1f} ms median of {vox['repeats']} "
+                  f"({torch.get_num_threads()} threads)")
+        return 0
+    res = benchmark.bench_suggest(args.category, args.n, args.resolution, args.repeats or 5,
+                                  [m for m in args.models.split(",") if m] or None)
     if args.json:
-        print(json.dumps(result))
-    else:
-        print(f"voxelize {vox['triangles']} triangles -> {vox['resolution']}^3: "
-              f"{vox['median_s'] * 1000:.1f} ms median of {vox['repeats']} "
-              f"({result['threads']} threads)")
+        print(json.dumps(res))
+        return 0
+    print(f"{args.category}: one round of N={res['n']} suggestions at {res['resolution']}^3, "
+          f"median of {res['repeats']}, {res['threads']} threads, "
+          f"peak RSS {res['peak_rss_mb']:.0f} MB")
+    for kind, r in res["models"].items():
+        paper = benchmark.PAPER_GPU_SECONDS.get(kind)
+        stages = ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in r["stages_s"].items())
+        ref = f"(paper, GPU: ~{paper:.0f} s)" if paper else ""
+        print(f"  {kind:6s} {r['end_to_end_s']:.3f} s {ref}  [{stages}]")
     return 0
 
 

@@ -46,3 +46,48 @@ def bench_voxelizer(n_triangles: int = 50_000, res: int = 64, repeats: int = 15)
     seconds = median_time(lambda: voxelize(verts, faces, res, [-1.1] * 3, [1.1] * 3), repeats)
     return {"triangles": int(len(faces)), "resolution": res, "repeats": repeats,
             "median_s": seconds}
+
+
+# The paper's GPU figures (RTX 2080 Ti), from docs/reference notes: one round of 4 suggestions.
+PAPER_GPU_SECONDS = {"cimle": 13.0, "cddpm": 38.0, "mdn": None, "cgan": None}
+PAPER_GPU_LATENTS = {"mdn": 0.73, "cgan": 0.083, "cimle": 0.069, "cddpm": 25.0}
+
+
+def bench_suggest(category: str = "chair", n: int = 4, resolution: int = 64, repeats: int = 5,
+                  models: list[str] | None = None, weights_dir: str | None = None) -> dict:
+    """Median end-to-end and per-stage seconds of ``Session.suggest`` for each PSN.
+
+    The assembly is one initial part sampled from the category's latent prior (seed 0), given
+    in world coordinates without a frame, so every run also estimates the frame.
+    """
+    import resource
+    import torch
+
+    from .assembly import Assembly, PartMesh
+    from .session import Session
+
+    session = Session(category, weights_dir=weights_dir)
+    start = session.initial_parts(1, seed=0, label=session.labels[0])[0]
+    kinds = models or session.psn_kinds
+    out: dict = {"n": n, "resolution": resolution, "threads": torch.get_num_threads(),
+                 "category": category, "repeats": repeats, "models": {}}
+    for kind in kinds:
+        runs = []
+
+        def once() -> None:
+            asm = Assembly([PartMesh(start.verts, start.faces)])
+            t0 = time.perf_counter()
+            rnd = session.suggest(asm, n=n, model=kind, seed=1, resolution=resolution)
+            runs.append((time.perf_counter() - t0, rnd.timings))
+
+        once()  # warm-up (first-call allocations, lazy inits)
+        runs.clear()
+        for _ in range(repeats):
+            once()
+        stages = sorted({k for _, t in runs for k in t})
+        out["models"][kind] = {
+            "end_to_end_s": statistics.median(r[0] for r in runs),
+            "stages_s": {k: statistics.median(t.get(k, 0.0) for _, t in runs) for k in stages},
+        }
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return out

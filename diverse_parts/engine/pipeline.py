@@ -92,10 +92,16 @@ def _no_progress(fraction: float, stage: str) -> None:
 # ---- 1. frame ------------------------------------------------------------------------------
 
 def part_triangles(parts: list[PartMesh]) -> np.ndarray:
-    try:
-        return gather_triangles([(p.verts, p.faces) for p in parts])
-    except VoxelizeError as exc:
-        raise AssemblyError(f"the assembly cannot be used: {exc}") from exc
+    chunks = []
+    for i, p in enumerate(parts):
+        try:
+            chunks.append(gather_triangles([(p.verts, p.faces)]))
+        except VoxelizeError as exc:
+            msg = str(exc).replace("mesh 0: ", "")
+            raise AssemblyError(f"{p.name or f'part {i}'}: {msg}") from exc
+    if not chunks:
+        raise AssemblyError("the assembly is empty: select at least one mesh part")
+    return np.concatenate(chunks)
 
 
 def normalised_part_grid(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -209,9 +215,27 @@ class Condition:
     timings: dict = field(default_factory=dict)
 
 
-def condition_on(models: Models, assembly: Assembly) -> Condition:
+MAX_SIZE_RATIO = 100.0  # a part this much larger than another is almost surely a mistake
+
+
+def check_parts(assembly: Assembly) -> None:
+    """Clear errors for assemblies no model can use, before any work is done."""
     if not assembly.parts:
         raise AssemblyError("the assembly is empty: select at least one mesh part")
+    tris = [part_triangles([p]) for p in assembly.parts]  # NaN, empty, degenerate -> errors
+    sizes = np.array([float(np.ptp(t.reshape(-1, 3), axis=0).max()) for t in tris])
+    if sizes.min() <= 0:
+        raise AssemblyError("a part has no extent (all its vertices coincide)")
+    if sizes.max() / sizes.min() > MAX_SIZE_RATIO:
+        big, small = int(sizes.argmax()), int(sizes.argmin())
+        name = assembly.parts[big].name or f"part {big}"
+        other = assembly.parts[small].name or f"part {small}"
+        raise AssemblyError(f"{name} is {sizes.max() / sizes.min():.0f} times larger than "
+                            f"{other}; parts of one shape should be of comparable size")
+
+
+def condition_on(models: Models, assembly: Assembly) -> Condition:
+    check_parts(assembly)
     t0 = time.perf_counter()
     frame = assembly.frame or estimate_frame(models, assembly)                       # 1
     t1 = time.perf_counter()

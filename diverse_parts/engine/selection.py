@@ -79,7 +79,7 @@ def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: Fi
     over = ok & (scores.overlap > cfg.max_overlap)
     stats.overlap = int(over.sum())
     ok &= ~over
-    floating = ok & ~scores.contact
+    floating = ok & ~np.asarray(scores.contact, dtype=bool)
     stats.floating = int(floating.sum())
     ok &= ~floating
 

@@ -1,0 +1,58 @@
+"""Diverse selection: filters fire on what they should, duplicates are removed."""
+import numpy as np
+
+from diverse_parts.engine.selection import (CandidateScores, FilterConfig, placement_scores,
+                                            select_diverse)
+
+
+def scores(m, overlap=None, contact=None, volume=None):
+    return CandidateScores(overlap=np.zeros(m) if overlap is None else np.asarray(overlap),
+                           contact=np.ones(m, bool) if contact is None else np.asarray(contact),
+                           volume=np.full(m, 100) if volume is None else np.asarray(volume))
+
+
+def test_planted_duplicate_is_removed():
+    rng = np.random.default_rng(0)
+    z = rng.random((6, 128))
+    z[3] = z[1] + 1e-4  # a near-copy of candidate 1
+    chosen, stats = select_diverse(z, 5, scores(6), FilterConfig())
+    assert stats.duplicate == 1
+    assert not {1, 3} <= set(chosen)
+    assert len(chosen) == 5 and stats.fallback == 0
+
+
+def test_overlap_floating_and_empty_filters():
+    z = np.random.default_rng(1).random((5, 128))
+    sc = scores(5, overlap=[0.0, 0.9, 0.0, 0.0, 0.0], contact=[1, 1, 0, 1, 1],
+                volume=[10, 10, 10, 0, 10])
+    chosen, stats = select_diverse(z, 2, sc, FilterConfig())
+    assert (stats.overlap, stats.floating, stats.empty) == (1, 1, 1)
+    assert set(chosen) == {0, 4}
+
+
+def test_fallback_never_returns_empty_parts():
+    z = np.random.default_rng(2).random((4, 128))
+    sc = scores(4, overlap=[0.9, 0.9, 0.9, 0.0], volume=[10, 10, 10, 0])
+    chosen, stats = select_diverse(z, 3, sc, FilterConfig())
+    assert 3 not in chosen and len(chosen) == 3 and stats.fallback == 3
+
+
+def test_farthest_point_prefers_distinct_and_respects_existing():
+    z = np.array([[0.0] * 4, [0.01] * 4, [1.0] * 4, [0.5] * 4])
+    chosen, _ = select_diverse(z, 2, scores(4), FilterConfig(min_latent_distance=0.001))
+    assert chosen == [0, 2]
+    chosen, _ = select_diverse(z, 1, scores(4), FilterConfig(min_latent_distance=0.001),
+                               existing=np.array([[0.0] * 4, [1.0] * 4]))
+    assert chosen == [3]
+
+
+def test_placement_scores_measure_overlap_and_contact():
+    asm = np.zeros((8, 8, 8), bool)
+    asm[:4] = True
+    placed = np.zeros((3, 8, 8, 8))
+    placed[0, 2:6] = 1.0   # half inside the assembly
+    placed[1, 4:6] = 1.0   # touching
+    placed[2, 7:] = 1.0    # away from it
+    sc = placement_scores(placed, asm, FilterConfig())
+    assert np.allclose(sc.overlap, [0.5, 0.0, 0.0])
+    assert list(sc.contact) == [True, True, False]

@@ -1,0 +1,23 @@
+"""Fit the per-label latent prior (initial parts) on the train split's part codes."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diverse_parts.engine import weights
+from diverse_parts.engine.models.prior import LatentPrior, PriorConfig
+from weights_tools.train_psn import encode_grids, load_encoder
+
+
+def train_prior(run_dir: str | Path, ds, device: str = "cpu") -> dict:
+    run_dir = Path(run_dir)
+    encode = load_encoder(run_dir, device)
+    parts = np.asarray(ds.split_parts("train"))
+    z = encode_grids(encode, lambda idx: ds.part_grids(parts[idx]), len(parts), desc="prior")
+    labels = torch.as_tensor(np.asarray(ds.label)[parts].astype(np.int64))
+    prior = LatentPrior(PriorConfig(latent_dim=z.shape[1], num_labels=len(ds.labels)))
+    prior.fit(z.cpu().float(), labels)
+    weights.save_module(run_dir / "weights", "prior", prior, prior.config)
+    return {"prior_parts": int(len(parts))}
