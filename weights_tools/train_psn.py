@@ -257,7 +257,8 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
             continue
         cfg = make_config(kind, **(configs or {}).get(kind, {}))
         model = make_psn(kind, cfg).to(dev)
-        epochs = max(1, round(cfg.epochs * epochs_scale))
+        # fixed step budget: fewer epochs over a larger pair set (see PSNConfig.ref_pairs)
+        epochs = max(1, round(cfg.epochs * epochs_scale * min(1.0, cfg.ref_pairs / max(1, y_tr.shape[0]))))
         t1 = time.perf_counter()
         fit(model, y_tr, z_tr, epochs, cfg.batch_size, cfg.lr, seed + i, ldir / f"{name}.jsonl",
             kind, cfg.weight_decay)

@@ -44,7 +44,10 @@ class PSNConfig(ConfigBase):
     latent_dim: int = 128   # D: part latent
     cond_dim: int = 128     # C: assembly code
     lr: float = 1e-4
-    epochs: int = 300       # training epochs over the pair set at epochs_scale = 1
+    epochs: int = 300       # training epochs over ref_pairs pairs at epochs_scale = 1
+    # epochs are defined for a pair set of this size; train_psn scales them by
+    # min(1, ref_pairs / pairs) so a larger pair set keeps the same optimiser-step budget
+    ref_pairs: int = 1500
     batch_size: int = 128
     weight_decay: float = 0.0
 

@@ -23,7 +23,7 @@ from .psn import PSNBase, PSNConfig
 
 @dataclass
 class CDDPMConfig(PSNConfig):
-    hidden: int = 384
+    hidden: int = 256      # ~1 M parameters: CPU budget (the paper's U-Net had ~15 M)
     blocks: int = 3
     emb_dim: int = 256     # width of the time + condition embedding feeding FiLM
     time_dim: int = 128
@@ -32,7 +32,7 @@ class CDDPMConfig(PSNConfig):
     ema_decay: float = 0.999
     cond_dropout: float = 0.0  # >0 would enable classifier-free guidance; unused by default
     lr: float = 5e-4
-    epochs: int = 1500
+    epochs: int = 600
     batch_size: int = 256
 
 

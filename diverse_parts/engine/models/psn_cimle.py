@@ -16,11 +16,11 @@ from .psn import PSNBase, PSNConfig, mlp
 
 @dataclass
 class CIMLEConfig(PSNConfig):
-    hidden: int = 512
+    hidden: int = 384  # h samples per pair make each step h x a plain MLP step: keep it narrower
     noise_dim: int = 32
     samples: int = 4   # h: samples per training pair (paper: 4)
     lr: float = 3e-4
-    epochs: int = 300
+    epochs: int = 200
 
 
 class CIMLE(PSNBase):

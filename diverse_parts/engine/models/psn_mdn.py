@@ -22,7 +22,7 @@ class MDNConfig(PSNConfig):
     min_log_std: float = -7.0  # floor: some latent dims are near-constant (saturated sigmoid)
     max_log_std: float = 1.0
     lr: float = 3e-4
-    epochs: int = 200
+    epochs: int = 150
 
 
 class MDN(PSNBase):
