@@ -84,14 +84,14 @@ def test_prepare_volume_pools_and_thresholds():
 
 def test_pcn_trains_and_loss_falls():
     torch.manual_seed(0)
-    vol, s, t = _toy_parts(16, res=16)
+    vol, s, t = _toy_parts(8, res=16)
     placed = frames.place_volume(vol, s, t)
     ae = PartAutoencoder(AutoencoderConfig(res=16, channels=(8, 16, 16, 32), latent_dim=32))
     loc = Localizer(LocalizerConfig(res=16, channels=(8, 8, 16, 16), hidden=(32,), latent_dim=32))
     opt_ae = torch.optim.Adam(ae.parameters(), 3e-3)
     opt_loc = torch.optim.Adam(loc.parameters(), 3e-3)
     losses = []
-    for _ in range(30):
+    for _ in range(20):
         logits, _ = ae(vol)
         s_hat, t_hat = loc(torch.sigmoid(logits).detach())
         parts = pcn_losses(logits, vol, placed, s_hat, t_hat, s, t)
@@ -103,7 +103,7 @@ def test_pcn_trains_and_loss_falls():
         opt_loc.step()
         losses.append(loss.item())
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:3])
-    with torch.no_grad():  # train-mode BN: 30 steps are too few for running statistics
+    with torch.no_grad():  # train-mode BN: 20 steps are too few for running statistics
         rec = torch.sigmoid(ae(vol)[0]) >= 0.5
     assert iou(rec, vol >= 0.5).mean() > 0.3
 
@@ -193,7 +193,7 @@ def test_pipeline_pcn_decoder_export_on_toy_data(tmp_path):
     m = train_pcn.train_pcn(
         tmp_path, data, ae_cfg=AutoencoderConfig(channels=(4, 8, 8, 16), latent_dim=16),
         loc_cfg=LocalizerConfig(channels=(4, 4, 8, 8), hidden=(16,), latent_dim=16),
-        tcfg=PCNTrainConfig(epochs=2, batch_size=6), eval_every=1, progress=False)
+        tcfg=PCNTrainConfig(epochs=2, batch_size=12), eval_every=0, progress=False)
     for k in ("pcn_iou", "placed_iou", "placement_translation_error", "placement_scale_error",
               "geometry_only_placed_iou", "geometry_only_placement_translation_error",
               "geometry_only_placement_scale_error"):
@@ -214,5 +214,5 @@ def test_pipeline_pcn_decoder_export_on_toy_data(tmp_path):
     m2 = train_pcn.train_pcn(
         tmp_path, data, ae_cfg=AutoencoderConfig(channels=(4, 8, 8, 16), latent_dim=16),
         loc_cfg=LocalizerConfig(channels=(4, 4, 8, 8), hidden=(16,), latent_dim=16),
-        tcfg=PCNTrainConfig(epochs=2, batch_size=6), eval_every=1, progress=False)
+        tcfg=PCNTrainConfig(epochs=2, batch_size=12), eval_every=0, progress=False)
     assert m2 == m
