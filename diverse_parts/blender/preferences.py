@@ -9,6 +9,25 @@ def addon_package() -> str:
     return __package__.rsplit(".", 1)[0]
 
 
+def get_preferences(context: bpy.types.Context | None = None) -> "DP_AddonPreferences | None":
+    """The add-on preferences, or None when the package is registered without being enabled
+    as an add-on (e.g. ``diverse_parts.register()`` in the bpy module)."""
+    context = context or bpy.context
+    addon = context.preferences.addons.get(addon_package())
+    return addon.preferences if addon is not None else None
+
+
+def session_options(context: bpy.types.Context | None = None) -> dict:
+    """What the engine Session is built from: device, threads, extra weights folder."""
+    from .jobs import resolve_weights_dir
+
+    prefs = get_preferences(context)
+    return {"device": prefs.device.lower() if prefs else "cpu",
+            "threads": (prefs.threads or None) if prefs else None,
+            "weights_dir": resolve_weights_dir(prefs.weights_dir if prefs else "",
+                                               addon_package())}
+
+
 class DP_AddonPreferences(bpy.types.AddonPreferences):
     bl_idname = addon_package()
 
@@ -36,6 +55,10 @@ class DP_AddonPreferences(bpy.types.AddonPreferences):
         layout.prop(self, "device")
         layout.prop(self, "threads")
         layout.prop(self, "weights_dir")
+        from .jobs import resolve_weights_dir
+
+        used = resolve_weights_dir(self.weights_dir, addon_package())
+        layout.label(text=f"Looking in: {used or '(shipped weights only)'}", icon="FILE_FOLDER")
         layout.prop(self, "default_n")
 
 
