@@ -1,9 +1,9 @@
 """``python -m weights_tools export --run runs/chair --out diverse_parts/weights/chair``.
 
 Copies every model a run holds in ``<run>/weights`` (pcn, localizer, localizer_geometry_only,
-decoder, psn_*, classifier, ...), each re-verified and re-written as fp16 safetensors + JSON by
-``engine.weights``, and writes ``manifest.json`` with configs, the dataset summary and hash,
-training times, test metrics (under "metrics") and the sha256 of every file.
+decoder, psn_*, classifier, ...), each verified (sha256, rebuilt from its config) and copied
+as the fp16 safetensors + JSON written by ``engine.weights.save_module``, and writes
+``manifest.json`` with configs, the dataset summary and hash, training times, test metrics (under "metrics") and the sha256 of every file.
 """
 from __future__ import annotations
 
@@ -31,14 +31,12 @@ def export(run: str | Path, out: str | Path, category: str | None = None,
         if p.is_file() and (p.suffix in (".safetensors", ".json")):
             p.unlink()
     for n in names:
-        module = weights.load_module(src, n)  # verifies the run's sha256, rebuilds the model
-        rec = json.loads((src / f"{n}.json").read_text())
-        cfg = type(module.cfg).from_dict(rec["config"]) if hasattr(module, "cfg") else None
-        if cfg is None:
-            shutil.copy2(src / f"{n}.safetensors", out / f"{n}.safetensors")
-            shutil.copy2(src / f"{n}.json", out / f"{n}.json")
-        else:
-            weights.save_module(out, n, module, cfg)
+        # Verify the run's file against its sha256 and rebuild the model (catches a config that
+        # does not fit the tensors), then copy: save_module already wrote fp16 safetensors.
+        weights.load_module(src, n)
+        shutil.copy2(src / f"{n}.safetensors", out / f"{n}.safetensors")
+        shutil.copy2(src / f"{n}.json", out / f"{n}.json")
+
     def _j(name):
         p = run / name
         return json.loads(p.read_text()) if p.is_file() else {}
