@@ -61,6 +61,8 @@ def find_bundle(category: str, extra: str | os.PathLike | None = None) -> Path:
 def load_models(bundle: Path, device: str = "cpu") -> tuple[Models, dict]:
     loaded = load_bundle(bundle, device=device)
     mods, manifest = loaded["modules"], loaded["manifest"]
+    if "classifier" not in mods and "label_classifier" in mods:
+        mods["classifier"] = mods["label_classifier"]
     needed = ("pcn", "decoder", "classifier", "localizer_geometry_only")
     missing = [name for name in needed if name not in mods]
     psns = {name[4:]: m for name, m in mods.items() if name.startswith("psn_")}
