@@ -65,9 +65,11 @@ class ImplicitConfig(ConfigBase):
 
 @dataclass
 class PCNTrainConfig(ConfigBase):
-    # ~1.5-3.5 s per batch of 16+16 on 2 shared CPU cores (measured): 12 epochs over ~1600
-    # parts fit the 25 min budget
-    epochs: int = 12
+    # Measured fwd+bwd per batch of 16 (AE + both localisers), 2 CPU cores: 0.33 s when the
+    # cores were nearly free, up to 3.3 s when shared with other jobs. ~1600 train parts = 100
+    # batches: ~40-60 s/epoch on free cores -> 20 epochs ~15-20 min. logs/pcn.jsonl records
+    # seconds per epoch; scale with --epochs-scale if the machine is slower.
+    epochs: int = 20
     batch_size: int = 16
     lr_ae: float = 1e-3
     lr_loc: float = 1e-3
@@ -81,8 +83,9 @@ class PCNTrainConfig(ConfigBase):
 
 @dataclass
 class DecoderTrainConfig(ConfigBase):
-    # ~1.7 s per batch of 32 parts x 1024 points on 2 shared CPU cores (measured)
-    epochs: int = 15
+    # Measured ~1.4 s per batch of 32 parts x 1024 points on 2 *shared* CPU cores (FLOP count
+    # suggests ~0.3 s on free cores): 50 batches/epoch -> 25 epochs ~7-30 min.
+    epochs: int = 25
     batch_size: int = 32
     points_per_part: int = 1024
     lr: float = 1e-3
