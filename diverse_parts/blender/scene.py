@@ -184,7 +184,6 @@ def fill_mesh(mesh: bpy.types.Mesh, verts: np.ndarray, faces: np.ndarray) -> Non
     mesh.polygons.add(len(faces))
     mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
     mesh.update(calc_edges=True)
-    mesh.validate(clean_customdata=False)
     mesh.shade_smooth()
 
 

@@ -1,0 +1,353 @@
+"""The Blender layer with real bpy data: registration, polls, error reports, the job runner
+(cancel during a real engine call), big meshes, and a scripted session with the shipped chair
+weights (skipped until they exist: untrained models decode no usable part)."""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+import diverse_parts  # noqa: E402
+from diverse_parts.blender import jobs  # noqa: E402
+from diverse_parts.blender import scene as dp_scene  # noqa: E402
+from diverse_parts.engine.pipeline import SHAPE_BOX  # noqa: E402
+from diverse_parts.engine.voxelize import voxelize_triangles  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "diverse_parts" / "weights"
+HAVE_SHIPPED = (SHIPPED / "chair" / "manifest.json").is_file()
+needs_shipped = pytest.mark.skipif(not HAVE_SHIPPED,
+                                   reason="shipped chair weights not trained yet")
+
+
+def _untrained_bundle(directory: Path) -> Path:
+    """A tiny bundle of untrained chair models (real files, real loader)."""
+    import torch
+
+    from diverse_parts.engine import weights
+    from diverse_parts.engine.models.classifier import ClassifierConfig, LabelClassifier
+    from diverse_parts.engine.models.config import (AutoencoderConfig, ImplicitConfig,
+                                                    LocalizerConfig)
+    from diverse_parts.engine.models.implicit import ImplicitDecoder
+    from diverse_parts.engine.models.pcn import Localizer, PartAutoencoder
+    from diverse_parts.engine.models.prior import LatentPrior, PriorConfig
+    from diverse_parts.engine.models.psn import make_psn
+
+    torch.manual_seed(0)
+    d = directory / "chair"
+    d.mkdir(parents=True, exist_ok=True)
+    labels = ("seat", "back", "legs", "arms")
+    ae = PartAutoencoder(AutoencoderConfig())
+    weights.save_module(d, "pcn", ae.eval(), ae.cfg)
+    loc = Localizer(LocalizerConfig(assembly_aware=True))
+    weights.save_module(d, "localizer", loc.eval(), loc.cfg)
+    loc0 = Localizer(LocalizerConfig())
+    weights.save_module(d, "localizer_geometry_only", loc0.eval(), loc0.cfg)
+    dec = ImplicitDecoder(ImplicitConfig())
+    weights.save_module(d, "decoder", dec, dec.cfg)
+    clf = LabelClassifier(ClassifierConfig(labels=labels))
+    weights.save_module(d, "classifier", clf.eval(), clf.config)
+    prior = LatentPrior(PriorConfig())
+    weights.save_module(d, "prior", prior, prior.config)
+    psn = make_psn("cimle")
+    weights.save_module(d, "psn_cimle", psn.eval(), psn.config)
+    weights.write_manifest(d, {"labels": list(labels), "category": "chair"})
+    return directory
+
+
+@pytest.fixture(scope="module")
+def weights_dir(tmp_path_factory):
+    """Shipped weights when trained (no extra folder), else an untrained bundle."""
+    old = os.environ.get(jobs.WEIGHTS_ENV)
+    path = "" if HAVE_SHIPPED else str(_untrained_bundle(tmp_path_factory.mktemp("w")))
+    if path:
+        os.environ[jobs.WEIGHTS_ENV] = path
+    else:
+        os.environ.pop(jobs.WEIGHTS_ENV, None)
+    yield path
+    jobs.clear_sessions()
+    if old is None:
+        os.environ.pop(jobs.WEIGHTS_ENV, None)
+    else:
+        os.environ[jobs.WEIGHTS_ENV] = old
+
+
+@pytest.fixture()
+def addon(weights_dir):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    diverse_parts.register()
+    yield bpy.context.scene
+    diverse_parts.unregister()
+
+
+def _box(name, size=(1.0, 1.0, 0.15), location=(0.0, 0.0, 0.0), scale=1.0):
+    """A closed box mesh object linked to the scene, selected and active."""
+    hx, hy, hz = (s / 2 for s in size)
+    v = np.array([[x, y, z] for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)])
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata(v.tolist(), [], quads)
+    obj = bpy.data.objects.new(name, mesh)
+    obj.location = location
+    obj.scale = (scale,) * 3
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def _select(*objs):
+    bpy.ops.object.select_all(action="DESELECT")
+    for o in objs:
+        o.select_set(True)
+    if objs:
+        bpy.context.view_layer.objects.active = objs[-1]
+
+
+def _suggestions():
+    return dp_scene.suggestion_objects(bpy.context.scene)
+
+
+def _torus_mesh(name, n_u, n_v, R=0.7, r=0.3):
+    """A closed torus of 2 * n_u * n_v triangles, built vectorised with foreach_set."""
+    u = np.linspace(0, 2 * np.pi, n_u, endpoint=False)[:, None]
+    w = np.linspace(0, 2 * np.pi, n_v, endpoint=False)[None, :]
+    v = np.stack([(R + r * np.cos(w)) * np.cos(u), (R + r * np.cos(w)) * np.sin(u),
+                  np.broadcast_to(r * np.sin(w), (n_u, n_v))], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n_u), np.arange(n_v), indexing="ij")
+    a, b = i * n_v + j, ((i + 1) % n_u) * n_v + j
+    c, d = ((i + 1) % n_u) * n_v + (j + 1) % n_v, i * n_v + (j + 1) % n_v
+    f = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                        np.stack([a, c, d], -1).reshape(-1, 3)])
+    mesh = dp_scene.new_mesh(name, v, f)
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+# ---- registration, polls, messages ---------------------------------------------------------
+
+def test_register_unregister_twice(weights_dir):
+    for _ in range(2):
+        diverse_parts.register()
+        assert hasattr(bpy.types, "DP_PT_main") and hasattr(bpy.types, "DP_UL_suggestions")
+        for name in ("new_initial", "suggest", "adopt", "reroll", "reroll_one",
+                     "replace_part", "clear", "cancel"):
+            assert hasattr(bpy.ops.diverse_parts, name)
+            getattr(bpy.ops.diverse_parts, name).get_rna_type()
+        diverse_parts.unregister()
+    assert not hasattr(bpy.types.Scene, "diverse_parts")
+
+
+def test_poll_false_with_nothing_selected(addon):
+    _select()
+    ops = bpy.ops.diverse_parts
+    assert not ops.suggest.poll()
+    assert not ops.adopt.poll()
+    assert not ops.reroll.poll()
+    assert not ops.reroll_one.poll()
+    assert not ops.replace_part.poll()
+    assert not ops.clear.poll()
+    with pytest.raises(RuntimeError, match="Select the mesh objects"):
+        ops.suggest()
+
+
+def test_non_mesh_selection_is_reported(addon):
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    addon.collection.objects.link(cam)
+    _select(cam)
+    with pytest.raises(RuntimeError, match="'?Cam'? is not a mesh object"):
+        bpy.ops.diverse_parts.suggest()
+    assert not _suggestions()
+
+
+def test_empty_mesh_is_reported(addon):
+    obj = bpy.data.objects.new("Nothing", bpy.data.meshes.new("Nothing"))
+    addon.collection.objects.link(obj)
+    _select(obj)
+    with pytest.raises(RuntimeError, match="'Nothing' has an empty mesh"):
+        bpy.ops.diverse_parts.suggest()
+    assert bpy.data.collections.get(dp_scene.ASSEMBLY) is None  # nothing was touched
+
+
+def test_world_space_evaluated_geometry(addon):
+    obj = _box("Seat", size=(1.0, 1.0, 1.0), location=(5.0, 0.0, 0.0), scale=2.0)
+    obj.modifiers.new("sub", "SUBSURF").levels = 1
+    part = dp_scene.part_from_object(obj, bpy.context.evaluated_depsgraph_get())
+    assert len(part.faces) == 6 * 4 * 2                     # modifier applied, triangulated
+    assert np.allclose(part.verts.mean(0), (5.0, 0.0, 0.0), atol=1e-5)  # world transform
+    assert part.verts[:, 0].max() > 5.5
+
+
+# ---- the job runner: cancel during a real engine call -------------------------------------
+
+def test_cancel_stops_a_real_engine_call_and_changes_nothing(addon, weights_dir):
+    from diverse_parts.engine.assembly import Assembly
+
+    seat = _box("Seat")
+    part = dp_scene.part_from_object(seat, bpy.context.evaluated_depsgraph_get())
+    session = jobs.get_session("chair", "cpu", weights_dir)
+    stages = []
+
+    def work(job):
+        def progress(fraction, stage):
+            stages.append(stage)
+            job.cancel()              # the artist presses Esc at the first progress report
+            job.progress(fraction, stage)
+        return session.suggest(Assembly([part]), 4, "cimle", 0, progress=progress)
+
+    before = set(bpy.data.objects.keys())
+    job = jobs.start("Suggest Parts", work)
+    assert jobs.busy()
+    assert job.done_event.wait(60)
+    job.thread.join(5)
+    assert stages == ["sample"]
+    assert isinstance(job.error, jobs.Cancelled) and job.cancelled and job.result is None
+    assert not jobs.busy()
+    assert set(bpy.data.objects.keys()) == before
+    assert bpy.data.collections.get(dp_scene.SUGGESTIONS) is None
+
+
+def test_only_one_job_at_a_time(addon):
+    release = threading.Event()
+    job = jobs.start("wait", lambda job: release.wait(10))
+    try:
+        assert not bpy.ops.diverse_parts.new_initial.poll()
+        with pytest.raises(RuntimeError, match="still running"):
+            jobs.start("second", lambda job: None)
+    finally:
+        release.set()
+        job.thread.join(5)
+    assert bpy.ops.diverse_parts.new_initial.poll()
+
+
+# ---- big meshes ----------------------------------------------------------------------------
+
+def test_two_million_triangles_are_handled_in_bounded_time(addon):
+    obj = _torus_mesh("Dense", 1000, 1000)
+    t0 = time.perf_counter()
+    part = dp_scene.part_from_object(obj, bpy.context.evaluated_depsgraph_get())
+    t1 = time.perf_counter()
+    assert len(part.faces) == 2_000_000
+    tris = part.verts[part.faces]
+    lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
+    tris = (tris - (lo + hi) / 2) / float((hi - lo).max())
+    t2 = time.perf_counter()
+    grid = voxelize_triangles(tris, 64, *SHAPE_BOX)
+    t3 = time.perf_counter()
+    print(f"\n2M triangles: Blender -> PartMesh {t1 - t0:.2f} s, voxelize {t3 - t2:.2f} s")
+    assert grid.sum() > 1000 and not grid[32, 32, 32]  # the torus hole stays empty
+    assert t1 - t0 < 5.0
+    assert t3 - t2 < 8.0  # ~2.7 s on an idle core; generous for shared CI machines
+
+
+# ---- a scripted session with the shipped chair weights -------------------------------------
+
+def _bbox(obj):
+    m = np.array(obj.matrix_world)
+    co = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    w = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
+    return w.min(0), w.max(0)
+
+
+@needs_shipped
+def test_scripted_session(addon, tmp_path):
+    scene = addon
+    settings = scene.diverse_parts
+    settings.count = 4
+    seat = _box("Seat")
+    legs_like = None
+    _select(seat)
+    assert bpy.ops.diverse_parts.suggest() == {"FINISHED"}
+    sugg = _suggestions()
+    assert len(sugg) == 4
+    labels = [dp_scene.suggestion_info(o)["label"] for o in sugg]
+    assert all(lb in ("seat", "back", "legs", "arms") for lb in labels)
+    instances = [o for o in bpy.data.collections[dp_scene.SUGGESTIONS].objects
+                 if dp_scene.is_instance(o)]
+    assert len(instances) == 4
+    assert all(o.instance_type == "COLLECTION" and o.instance_collection.name
+               == dp_scene.ASSEMBLY for o in instances)
+    assert [o.name for o in bpy.data.collections[dp_scene.ASSEMBLY].objects] == ["Seat"]
+
+    # reroll_one: only the active suggestion changes
+    target = sugg[1]
+    bpy.context.view_layer.objects.active = target
+    latents = {o.name: list(o[dp_scene.PROP_LATENT]) for o in sugg}
+    assert bpy.ops.diverse_parts.reroll_one() == {"FINISHED"}
+    after = _suggestions()
+    assert len(after) == 4
+    changed = [o for o in after if list(o[dp_scene.PROP_LATENT]) != latents.get(o.name)]
+    assert len(changed) == 1 and dp_scene.suggestion_info(changed[0])["index"] == 1
+
+    # adopt: back at its true place, in the assembly, the rest gone
+    chosen = after[0]
+    offset = np.array(dp_scene.suggestion_info(chosen)["offset"])
+    shown_lo, _ = _bbox(chosen)
+    bpy.context.view_layer.objects.active = chosen
+    bpy.ops.ed.undo_push(message="before adopt")
+    assert bpy.ops.diverse_parts.adopt() == {"FINISHED"}
+    parts = dp_scene.assembly_objects(scene)
+    assert len(parts) == 2 and not _suggestions()
+    adopted = [o for o in parts if o.name != "Seat"][0]
+    assert np.allclose(_bbox(adopted)[0], shown_lo - offset, atol=1e-4)
+    assert adopted.active_material.name.startswith("DP ")
+    legs_like = adopted.name
+
+    # undo restores the suggestions
+    bpy.ops.ed.undo()
+    assert len(_suggestions()) == 4
+    assert len(dp_scene.assembly_objects(bpy.context.scene)) == 1
+    bpy.ops.ed.redo()
+    scene = bpy.context.scene
+    assert len(dp_scene.assembly_objects(scene)) == 2 and not _suggestions()
+
+    # replace the seat: the other part is untouched
+    other = bpy.data.objects[legs_like]
+    other_m = np.array(other.matrix_world)
+    other_co = np.array([v.co for v in other.data.vertices])
+    seat = bpy.data.objects["Seat"]
+    _select(other, seat)
+    assert bpy.ops.diverse_parts.replace_part() == {"FINISHED"}
+    assert 1 <= len(_suggestions()) <= 4
+    other = bpy.data.objects[legs_like]
+    assert np.allclose(np.array(other.matrix_world), other_m)
+    assert np.allclose(np.array([v.co for v in other.data.vertices]), other_co)
+    assert bpy.ops.diverse_parts.clear() == {"FINISHED"}
+
+    # save, reload, suggest again (state from custom properties; condition rebuilt)
+    path = str(tmp_path / "session.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    scene = bpy.context.scene
+    assert dp_scene.read_frame(scene) is not None
+    _select(*dp_scene.assembly_objects(scene))
+    assert bpy.ops.diverse_parts.suggest() == {"FINISHED"}
+    assert _suggestions()
+    from diverse_parts.blender import operators
+    operators._conditions.clear()  # as after a restart: reroll_one rebuilds the condition
+    bpy.context.view_layer.objects.active = _suggestions()[0]
+    assert bpy.ops.diverse_parts.reroll_one() == {"FINISHED"}
+
+
+@needs_shipped
+def test_artist_scale_is_kept(addon):
+    settings = addon.diverse_parts
+    settings.count = 2
+    small = _box("Seat")
+    _select(small)
+    assert bpy.ops.diverse_parts.suggest() == {"FINISHED"}
+    size1 = np.mean([np.ptp(np.array(_bbox(o)), 0).max() for o in _suggestions()])
+    bpy.ops.diverse_parts.clear()
+    small.scale = (100.0, 100.0, 100.0)
+    small.location = (300.0, 0.0, 0.0)
+    dp_scene.set_assembly(addon, [])       # a new assembly: a new frame is estimated
+    _select(small)
+    assert bpy.ops.diverse_parts.suggest() == {"FINISHED"}
+    size100 = np.mean([np.ptp(np.array(_bbox(o)), 0).max() for o in _suggestions()])
+    assert 50 < size100 / size1 < 200
