@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-STAGES = ("pcn", "decoder", "psn")
+STAGES = ("pcn", "decoder", "psn", "prior")
 
 
 def seed_everything(seed: int) -> None:
@@ -82,6 +82,10 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             except ModuleNotFoundError as e:
                 raise SystemExit(f"psn stage unavailable: {e}") from None
             results[stage] = train_psn(out, ds, psn_kinds, device, seed, epochs_scale)
+        elif stage == "prior":
+            from weights_tools.train_prior import train_prior
+
+            results[stage] = train_prior(out, ds, device)
         else:
             raise ValueError(f"unknown stage {stage}")
         _record_timing(out, stage, time.time() - t0)

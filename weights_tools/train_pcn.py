@@ -98,6 +98,8 @@ class PartData:
     train: np.ndarray           # int64 part indices of the train split
     test: np.ndarray            # int64 part indices of the test split
     res64: int
+    part_ptr: np.ndarray | None = None  # [S+1] parts of shape i: part_ptr[i]:part_ptr[i+1]
+    shape_of: np.ndarray | None = None  # [P] shape index of each part
 
 
 def _grid_reader(ds, name: str):
@@ -145,7 +147,32 @@ def prepare_data(ds, chunk: int = 64) -> PartData:
                     torch.as_tensor(np.asarray(_get(ds, "parts", "scale"), np.float32)),
                     torch.as_tensor(np.asarray(_get(ds, "parts", "translation"), np.float32)),
                     np.concatenate(part64), parts_of(split_shapes(ds, "train")),
-                    parts_of(split_shapes(ds, "test")), res)
+                    parts_of(split_shapes(ds, "test")), res, part_ptr,
+                    np.repeat(np.arange(len(part_ptr) - 1), np.diff(part_ptr)))
+
+
+def assembly_volumes(data: PartData, idx: np.ndarray, rng: np.random.Generator,
+                     partial: float = 0.5) -> torch.Tensor:
+    """Assembly volumes the assembly-aware head is conditioned on, for parts ``idx``.
+
+    With probability ``partial`` a random non-empty subset of the other parts (suggestion time
+    sees partial assemblies), else all of them (the placement metric's setting). The union of
+    pooled volumes is their voxel-wise maximum.
+    """
+    if data.part_ptr is None or partial <= 0:
+        return data.others32[idx].float()
+    out = []
+    for i in idx:
+        a, b = (int(v) for v in data.part_ptr[data.shape_of[i]:data.shape_of[i] + 2])
+        others = [k for k in range(a, b) if k != i]
+        if len(others) > 1 and rng.random() < partial:
+            keep = rng.random(len(others)) < 0.5
+            if not keep.any():
+                keep[rng.integers(len(others))] = True
+            out.append(data.placed32[[k for k, f in zip(others, keep) if f]].float().amax(0))
+        else:
+            out.append(data.others32[i].float())
+    return torch.stack(out)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -271,6 +298,7 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
         for k in ("geo", "aw"):
             opts[k].param_groups[0]["lr"] = tcfg.lr_loc * f
         sums: dict[str, float] = {}
+        subset_rng = np.random.default_rng([seed, epoch])
         batches = _batches(data.train, tcfg.batch_size, seed, epoch)
         bar = tqdm(batches, desc=f"pcn {epoch + 1}/{epochs}", leave=False, disable=not progress)
         for i in bar:
@@ -283,7 +311,7 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
             # detached: the localisation loss does not reshape the shared encoder.
             ae.eval()
             with torch.no_grad():
-                y = ae.encode(data.others32[i].float().to(device))
+                y = ae.encode(assembly_volumes(data, i, subset_rng).to(device))
             ae.train(joint)
             loc_geo.train()
             loc_aw.train()
