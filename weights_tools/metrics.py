@@ -1,0 +1,219 @@
+"""Point-set and grid metrics of the paper's evaluation (Achlioptas et al. 2018 conventions).
+
+All distances are computed on CPU, vectorised (torch matmul for nearest neighbours, scipy for the
+exact EMD matching and the JSD grid lookup).
+
+Definitions (``a``: [N, 3], ``b``: [M, 3]):
+
+- **CD** (Chamfer, on squared distances, as the paper and Achlioptas et al.):
+  ``mean_i min_j |a_i - b_j|^2 + mean_j min_i |a_i - b_j|^2``.
+- **EMD**: exact optimal one-to-one matching (``scipy.optimize.linear_sum_assignment``) on
+  Euclidean distances, reported as the MEAN matched distance. Both sets must have the same
+  size; sets of different sizes, or larger than ``max_points``, are first subsampled (without
+  replacement, seeded) to ``min(N, M, max_points)`` points each. The default ``max_points=512``
+  keeps one matching at ~20 ms; above it this is an estimate of the full-set EMD.
+- **ED** between binary grids: Euclidean distance of the flattened 0/1 grids,
+  ``sqrt(#voxels where they differ)`` (paper, Table 1: not rescaled).
+- **COV / MMD** (generated set G against reference set R, distance CD): COV = fraction of R that
+  is the nearest neighbour (in R) of at least one member of G; MMD = mean over R of the distance
+  to its nearest member of G.
+- **JSD**: Jensen-Shannon divergence of the two sets' point distributions over a 28^3 grid of
+  points ``i / 27 - 0.5`` clipped to the ball of radius 0.5; every point counts once in the
+  cell of its nearest grid point (Achlioptas' code). ``base=2`` as in that code (disjoint
+  supports -> 1); ``base=np.e`` gives nats (disjoint -> ln 2).
+- **1-NNA**: leave-one-out 1-nearest-neighbour accuracy on G u R labelled by set; 50 % when the
+  sets are indistinguishable, 100 % when they are separated.
+- **Novelty**: each generated shape's distance to its nearest training shape; the fraction with
+  that distance below a threshold are near-copies (the threshold is the caller's; see
+  ``weights_tools.evaluate``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+EMD_MAX_POINTS = 512
+JSD_RESOLUTION = 28
+
+
+def _t(x, dtype=torch.float64) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x), dtype=dtype)
+
+
+def squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``|a_i - b_j|^2`` for ``a [..., N, 3]``, ``b [..., M, 3]`` -> ``[..., N, M]`` (>= 0)."""
+    d = (a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :] - 2.0 * a @ b.transpose(-1, -2)
+    return d.clamp_min_(0.0)
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Chamfer distance on squared distances between two point sets (float64)."""
+    d = squared_distances(_t(a), _t(b))
+    return float(d.min(1).values.mean() + d.min(0).values.mean())
+
+
+def chamfer_matrix(A: np.ndarray, B: np.ndarray, dtype: torch.dtype = torch.float32,
+                   max_elements: int = 1 << 24) -> np.ndarray:
+    """CD between every set of ``A [n, N, 3]`` and every set of ``B [m, M, 3]`` -> ``[n, m]``.
+
+    float32 by default (2048-point sets, 100 x 100 pairs in seconds); points in the unit box
+    make the expansion's rounding error ~1e-7, far below the distances compared. Each step holds
+    at most ``max_elements`` squared distances (64 MiB) in memory."""
+    A_t, B_t = _t(A, dtype), _t(B, dtype)
+    chunk = max(1, max_elements // (A_t.shape[1] * B_t.shape[1]))
+    out = torch.empty(len(A_t), len(B_t), dtype=torch.float64)
+    for i in range(len(A_t)):
+        a = A_t[i]
+        for j in range(0, len(B_t), chunk):
+            d = squared_distances(a[None], B_t[j:j + chunk])  # [cb, N, M]
+            out[i, j:j + chunk] = (d.min(2).values.mean(1) + d.min(1).values.mean(1)).double()
+    return out.numpy()
+
+
+def emd(a: np.ndarray, b: np.ndarray, max_points: int = EMD_MAX_POINTS,
+        rng: np.random.Generator | None = None) -> float:
+    """Exact EMD (mean matched Euclidean distance) after equal-size subsampling (module doc)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    k = min(len(a), len(b), max_points)
+    if k == 0:
+        raise ValueError("EMD of an empty point set")
+    rng = rng if rng is not None else np.random.default_rng(0)
+    if len(a) > k:
+        a = a[rng.choice(len(a), k, replace=False)]
+    if len(b) > k:
+        b = b[rng.choice(len(b), k, replace=False)]
+    cost = np.sqrt(squared_distances(_t(a), _t(b)).numpy())
+    rows, cols = linear_sum_assignment(cost)
+    return float(cost[rows, cols].mean())
+
+
+def grid_ed(a: np.ndarray, b: np.ndarray) -> float:
+    """Euclidean distance between two flattened binary grids: sqrt of the differing voxels."""
+    return float(np.sqrt(np.count_nonzero(np.asarray(a, bool) ^ np.asarray(b, bool))))
+
+
+def pairwise_grid_ed(grids: np.ndarray) -> np.ndarray:
+    """ED between every two of ``grids [k, R, R, R]`` (bool) -> ``[k, k]``."""
+    g = _t(np.asarray(grids, bool).reshape(len(grids), -1), torch.float32)
+    inter = g @ g.T
+    vol = g.sum(1)
+    diff = vol[:, None] + vol[None] - 2 * inter  # |a xor b| for 0/1 vectors
+    return np.sqrt(diff.clamp_min(0).double().numpy())
+
+
+def grid_to_points(grid: np.ndarray, lo: float = -0.5, hi: float = 0.5) -> np.ndarray:
+    """Occupied voxel centres of ``grid[x, y, z]``, centred at their bounding-box centre and
+    divided by the largest norm, so they fill the unit sphere (paper, Table 1)."""
+    g = np.asarray(grid, bool)
+    idx = np.argwhere(g)
+    if len(idx) == 0:
+        raise ValueError("grid_to_points of an empty grid")
+    pts = lo + (idx + 0.5) * (hi - lo) / g.shape[0]
+    pts = pts - (pts.min(0) + pts.max(0)) / 2
+    r = float(np.linalg.norm(pts, axis=1).max())
+    return pts / r if r > 0 else pts  # a single voxel stays at the origin
+
+
+def mean_pairwise(d: np.ndarray) -> float:
+    """Mean of the off-diagonal entries of a symmetric distance matrix."""
+    k = len(d)
+    if k < 2:
+        raise ValueError("pairwise mean needs at least two items")
+    return float((d.sum() - np.trace(d)) / (k * (k - 1)))
+
+
+# ---- set-to-set metrics ----------------------------------------------------------------------
+
+def coverage(d_gen_ref: np.ndarray) -> float:
+    """COV in [0, 1]: fraction of reference items nearest to some generated item."""
+    nearest = d_gen_ref.argmin(1)
+    return float(len(np.unique(nearest)) / d_gen_ref.shape[1])
+
+
+def mmd(d_gen_ref: np.ndarray) -> float:
+    """MMD: mean over reference items of the distance to the closest generated item."""
+    return float(d_gen_ref.min(0).mean())
+
+
+def one_nna(d_gg: np.ndarray, d_gr: np.ndarray, d_rr: np.ndarray) -> float:
+    """Leave-one-out 1-NN accuracy in [0, 1] of classifying G u R by set membership."""
+    n_g, n_r = d_gr.shape
+    full = np.block([[d_gg, d_gr], [d_gr.T, d_rr]]).astype(np.float64).copy()
+    np.fill_diagonal(full, np.inf)
+    label = np.r_[np.zeros(n_g, bool), np.ones(n_r, bool)]
+    return float((label[full.argmin(1)] == label).mean())
+
+
+def jsd_grid(resolution: int = JSD_RESOLUTION) -> np.ndarray:
+    """Achlioptas' grid: points ``i / (res - 1) - 0.5`` inside the ball of radius 0.5."""
+    c = np.arange(resolution) / (resolution - 1) - 0.5
+    g = np.stack(np.meshgrid(c, c, c, indexing="ij"), -1).reshape(-1, 3)
+    return g[np.linalg.norm(g, axis=1) <= 0.5]
+
+
+def occupancy_counts(point_sets: np.ndarray | list[np.ndarray],
+                     resolution: int = JSD_RESOLUTION) -> np.ndarray:
+    """Points per cell of the JSD grid (every point of every set, nearest grid point)."""
+    tree = cKDTree(jsd_grid(resolution))
+    pts = np.concatenate([np.asarray(p, np.float64).reshape(-1, 3) for p in point_sets])
+    _, idx = tree.query(pts)
+    return np.bincount(idx, minlength=tree.n).astype(np.float64)
+
+
+def _entropy(p: np.ndarray, base: float) -> float:
+    p = p[p > 0]
+    return float(-(p * np.log(p)).sum() / np.log(base))
+
+
+def jsd_from_counts(p: np.ndarray, q: np.ndarray, base: float = 2.0) -> float:
+    p, q = p / p.sum(), q / q.sum()
+    return _entropy((p + q) / 2, base) - (_entropy(p, base) + _entropy(q, base)) / 2
+
+
+def jsd(gen_sets, ref_sets, resolution: int = JSD_RESOLUTION, base: float = 2.0) -> float:
+    """JSD between the pooled point distributions of two collections of point sets."""
+    return jsd_from_counts(occupancy_counts(gen_sets, resolution),
+                           occupancy_counts(ref_sets, resolution), base)
+
+
+@dataclass
+class Novelty:
+    nearest: np.ndarray   # [n_gen] distance to the nearest training shape
+    nearest_index: np.ndarray
+    threshold: float
+    copy_fraction: float  # fraction of generated shapes with nearest < threshold
+
+
+def novelty(d_gen_train: np.ndarray, threshold: float) -> Novelty:
+    nearest = d_gen_train.min(1)
+    return Novelty(nearest, d_gen_train.argmin(1), float(threshold),
+                   float((nearest < threshold).mean()))
+
+
+@dataclass
+class SetMetrics:
+    cov: float      # fraction
+    mmd: float      # CD units
+    jsd: float
+    nna: float      # fraction
+
+    def scaled(self) -> dict:
+        """The paper's units: COV %, MMD x 10^3, JSD x 10^2, 1-NNA %."""
+        return {"cov_pct": 100 * self.cov, "mmd_e3": 1e3 * self.mmd, "jsd_e2": 1e2 * self.jsd,
+                "nna_pct": 100 * self.nna}
+
+
+def set_metrics(gen: np.ndarray, ref: np.ndarray, d_rr: np.ndarray | None = None,
+                jsd_base: float = 2.0) -> tuple[SetMetrics, dict]:
+    """COV, MMD, JSD, 1-NNA of generated point sets ``gen [n, N, 3]`` against ``ref [m, N, 3]``;
+    also returns the CD matrices (``d_rr`` may be passed in to reuse it across methods)."""
+    d_gr = chamfer_matrix(gen, ref)
+    d_gg = chamfer_matrix(gen, gen)
+    d_rr = chamfer_matrix(ref, ref) if d_rr is None else d_rr
+    m = SetMetrics(coverage(d_gr), mmd(d_gr), jsd(gen, ref, base=jsd_base),
+                   one_nna(d_gg, d_gr, d_rr))
+    return m, {"gen_ref": d_gr, "gen_gen": d_gg, "ref_ref": d_rr}
