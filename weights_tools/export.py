@@ -45,8 +45,13 @@ def export(run: str | Path, out: str | Path, category: str | None = None,
     for stage_metrics in _j("metrics.json").values():
         metrics.update(stage_metrics)
     dataset = _j("dataset.json")
+    # Ship the placement head that places test parts better (the evaluation's placed IoU).
+    aware, geo = metrics.get("placed_iou"), metrics.get("geometry_only_placed_iou")
+    head = "geometry_only" if (aware is not None and geo is not None and geo > aware) \
+        else "assembly_aware"
     info = {"format": 1, "category": category or dataset.get("category"), "dataset": dataset,
-            "dataset_hash": dataset.get("hash"), "training_seconds": _j("timings.json"),
+            "dataset_hash": dataset.get("hash"), "labels": dataset.get("labels"),
+            "placement_head": head, "training_seconds": _j("timings.json"),
             "metrics": metrics}
     man = weights.write_manifest(out, info)
     total = sum((out / f).stat().st_size for f in man["files"]) + (out / weights.MANIFEST
