@@ -83,20 +83,22 @@ def test_jsd_identical_and_disjoint():
 
 def test_one_nna_same_distribution_and_separated():
     rng = np.random.default_rng(5)
-    # Each "shape" is a tiny point set; distances between them are CDs.
-    g = rng.normal(size=(150, 4, 3)) * 0.05 + rng.normal(size=(150, 1, 3))
-    r = rng.normal(size=(150, 4, 3)) * 0.05 + rng.normal(size=(150, 1, 3))
-    acc = M.one_nna(M.chamfer_matrix(g, g), M.chamfer_matrix(g, r), M.chamfer_matrix(r, r))
-    assert 0.4 < acc < 0.6
+    # Each "shape" is one point here; the distance between two is their squared distance.
+    g, r = rng.normal(size=(300, 3)), rng.normal(size=(300, 3))
+
+    def dist(a, b):
+        return ((a[:, None] - b[None]) ** 2).sum(-1)
+
+    acc = M.one_nna(dist(g, g), dist(g, r), dist(r, r))
+    assert 0.42 < acc < 0.58
     far = r + [20, 0, 0]
-    acc = M.one_nna(M.chamfer_matrix(g, g), M.chamfer_matrix(g, far), M.chamfer_matrix(far, far))
-    assert acc == 1.0
+    assert M.one_nna(dist(g, g), dist(g, far), dist(far, far)) == 1.0
 
 
 def test_set_metrics_and_novelty():
     rng = np.random.default_rng(6)
     ref = rng.uniform(-0.4, 0.4, (8, 256, 3))
-    m, mats = M.set_metrics(ref, ref)
+    m, mats = M.set_metrics(ref, ref, nna_points=64)
     assert m.cov == 1.0 and m.mmd == pytest.approx(0, abs=1e-6) and m.jsd == pytest.approx(0)
     assert m.scaled()["cov_pct"] == 100.0
     nov = M.novelty(mats["gen_ref"], threshold=1e-4)

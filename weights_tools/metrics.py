@@ -1,7 +1,7 @@
 """Point-set and grid metrics of the paper's evaluation (Achlioptas et al. 2018 conventions).
 
-All distances are computed on CPU, vectorised (torch matmul for nearest neighbours, scipy for the
-exact EMD matching and the JSD grid lookup).
+All on CPU: KD-trees (scipy) for the many set-to-set Chamfer distances, torch for small dense
+distance matrices, scipy for the exact EMD matching and the JSD grid lookup.
 
 Definitions (``a``: [N, 3], ``b``: [M, 3]):
 
@@ -21,8 +21,9 @@ Definitions (``a``: [N, 3], ``b``: [M, 3]):
   points ``i / 27 - 0.5`` clipped to the ball of radius 0.5; every point counts once in the
   cell of its nearest grid point (Achlioptas' code). ``base=2`` as in that code (disjoint
   supports -> 1); ``base=np.e`` gives nats (disjoint -> ln 2).
-- **1-NNA**: leave-one-out 1-nearest-neighbour accuracy on G u R labelled by set; 50 % when the
-  sets are indistinguishable, 100 % when they are separated.
+- **1-NNA**: leave-one-out 1-nearest-neighbour accuracy (CD) on G u R labelled by set; 50 % when
+  the sets are indistinguishable, 100 % when they are separated. ``set_metrics`` computes it on
+  512-point subsamples (three CD matrices instead of one; documented there).
 - **Novelty**: each generated shape's distance to its nearest training shape; the fraction with
   that distance below a threshold are near-copies (the threshold is the caller's; see
   ``weights_tools.evaluate``).
@@ -56,22 +57,32 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(d.min(1).values.mean() + d.min(0).values.mean())
 
 
-def chamfer_matrix(A: np.ndarray, B: np.ndarray, dtype: torch.dtype = torch.float32,
-                   max_elements: int = 1 << 24) -> np.ndarray:
+def chamfer_matrix(A, B, same: bool = False) -> np.ndarray:
     """CD between every set of ``A [n, N, 3]`` and every set of ``B [m, M, 3]`` -> ``[n, m]``.
 
-    float32 by default (2048-point sets, 100 x 100 pairs in seconds); points in the unit box
-    make the expansion's rounding error ~1e-7, far below the distances compared. Each step holds
-    at most ``max_elements`` squared distances (64 MiB) in memory."""
-    A_t, B_t = _t(A, dtype), _t(B, dtype)
-    chunk = max(1, max_elements // (A_t.shape[1] * B_t.shape[1]))
-    out = torch.empty(len(A_t), len(B_t), dtype=torch.float64)
-    for i in range(len(A_t)):
-        a = A_t[i]
-        for j in range(0, len(B_t), chunk):
-            d = squared_distances(a[None], B_t[j:j + chunk])  # [cb, N, M]
-            out[i, j:j + chunk] = (d.min(2).values.mean(1) + d.min(1).values.mean(1)).double()
-    return out.numpy()
+    Exact nearest neighbours by KD-trees built once per set: one 2048 x 2048 pair costs a few
+    ms on one core, against ~40 ms for a dense torch distance matrix (memory-bound at K = 3).
+    ``same=True`` (B is A) computes only the upper triangle."""
+    A = [np.asarray(a, np.float64).reshape(-1, 3) for a in A]
+    B = A if same else [np.asarray(b, np.float64).reshape(-1, 3) for b in B]
+    ta = [cKDTree(a) for a in A]
+    tb = ta if same else [cKDTree(b) for b in B]
+    out = np.zeros((len(A), len(B)))
+    for i, a in enumerate(A):
+        for j in range(i + 1 if same else 0, len(B)):
+            d_ab, _ = tb[j].query(a)
+            d_ba, _ = ta[i].query(B[j])
+            out[i, j] = np.mean(d_ab ** 2) + np.mean(d_ba ** 2)
+    if same:
+        out = out + out.T
+    return out
+
+
+def subsample_sets(sets, k: int, seed: int = 0) -> np.ndarray:
+    """``k`` points of each set (without replacement, seeded), for the cheaper metrics."""
+    rng = np.random.default_rng(seed)
+    return np.stack([s if len(s) <= k else s[rng.choice(len(s), k, replace=False)]
+                     for s in map(np.asarray, sets)])
 
 
 def emd(a: np.ndarray, b: np.ndarray, max_points: int = EMD_MAX_POINTS,
@@ -207,13 +218,18 @@ class SetMetrics:
                 "nna_pct": 100 * self.nna}
 
 
-def set_metrics(gen: np.ndarray, ref: np.ndarray, d_rr: np.ndarray | None = None,
-                jsd_base: float = 2.0) -> tuple[SetMetrics, dict]:
-    """COV, MMD, JSD, 1-NNA of generated point sets ``gen [n, N, 3]`` against ``ref [m, N, 3]``;
-    also returns the CD matrices (``d_rr`` may be passed in to reuse it across methods)."""
+def set_metrics(gen, ref, d_rr_nna: np.ndarray | None = None, nna_points: int = 512,
+                jsd_base: float = 2.0, seed: int = 0) -> tuple[SetMetrics, dict]:
+    """COV, MMD, JSD, 1-NNA of generated point sets ``gen [n, N, 3]`` against ``ref [m, N, 3]``.
+
+    COV, MMD and JSD use all points (the paper's 2048); 1-NNA, which needs the two extra
+    within-set matrices, uses ``nna_points`` per set (seeded subsample; ``d_rr_nna`` may be
+    passed in to reuse the reference's matrix across methods). Returns the matrices too."""
     d_gr = chamfer_matrix(gen, ref)
-    d_gg = chamfer_matrix(gen, gen)
-    d_rr = chamfer_matrix(ref, ref) if d_rr is None else d_rr
+    g_s, r_s = subsample_sets(gen, nna_points, seed), subsample_sets(ref, nna_points, seed)
+    d_rr = chamfer_matrix(r_s, r_s, same=True) if d_rr_nna is None else d_rr_nna
+    d_gg = chamfer_matrix(g_s, g_s, same=True)
+    d_gr_s = chamfer_matrix(g_s, r_s)
     m = SetMetrics(coverage(d_gr), mmd(d_gr), jsd(gen, ref, base=jsd_base),
-                   one_nna(d_gg, d_gr, d_rr))
-    return m, {"gen_ref": d_gr, "gen_gen": d_gg, "ref_ref": d_rr}
+                   one_nna(d_gg, d_gr_s, d_rr))
+    return m, {"gen_ref": d_gr, "nna_ref_ref": d_rr}
