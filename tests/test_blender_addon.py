@@ -291,7 +291,8 @@ def test_scripted_session(addon, tmp_path):
     shown_lo, _ = _bbox(chosen)
     bpy.context.view_layer.objects.active = chosen
     bpy.ops.ed.undo_push(message="before adopt")
-    assert bpy.ops.diverse_parts.adopt() == {"FINISHED"}
+    # Scripts push undo steps only when asked (the third bpy.ops argument); the UI always does.
+    assert bpy.ops.diverse_parts.adopt("EXEC_DEFAULT", True) == {"FINISHED"}
     parts = dp_scene.assembly_objects(scene)
     assert len(parts) == 2 and not _suggestions()
     adopted = [o for o in parts if o.name != "Seat"][0]

@@ -176,10 +176,13 @@ def _redraw_panels(context: bpy.types.Context) -> None:
 
 def _show_round(context: bpy.types.Context, suggestions: list[Suggestion], state: dict,
                 frame: Frame, context_objs: list[bpy.types.Object],
-                instance_of: bpy.types.Collection | None) -> list[bpy.types.Object]:
-    """Replace what is shown by ``suggestions``, each beside a linked instance of the assembly."""
+                instance_of: Callable[[], bpy.types.Collection] | None
+                ) -> list[bpy.types.Object]:
+    """Replace what is shown by ``suggestions``, each beside a linked instance of the assembly
+    (``instance_of`` makes the collection to instance, after the old round is cleared)."""
     scene = context.scene
     dp_scene.clear_suggestions(scene)
+    instanced = instance_of() if instance_of is not None else None
     coll = dp_scene.get_collection(scene, dp_scene.SUGGESTIONS)
     parts = [_bbox_world(o) for o in context_objs]  # the box is enough for the layout
     offsets = dp_scene.layout_offsets(parts, [s.verts for s in suggestions], len(suggestions))
@@ -188,8 +191,8 @@ def _show_round(context: bpy.types.Context, suggestions: list[Suggestion], state
         offsets = [(i * step[0], 0.0, 0.0) for i in range(len(suggestions))]
     objs = []
     for i, (sug, off) in enumerate(zip(suggestions, offsets)):
-        if instance_of is not None:
-            dp_scene.instance_empty(instance_of, off, coll, i)
+        if instanced is not None:
+            dp_scene.instance_empty(instanced, off, coll, i)
         objs.append(dp_scene.suggestion_object(sug, state["id"], i, off, coll))
     dp_scene.write_frame(scene, frame)
     dp_scene.write_round(scene, state)
@@ -312,7 +315,7 @@ class DP_OT_suggest(_EngineOperator, bpy.types.Operator):
                              len(rnd.suggestions), uids)
         _remember_condition(state["id"], rnd.cond)
         _show_round(context, rnd.suggestions, state, rnd.frame, objs,
-                    dp_scene.get_collection(scene, dp_scene.ASSEMBLY))
+                    lambda: dp_scene.get_collection(scene, dp_scene.ASSEMBLY))
 
 
 def _frame_for(scene: bpy.types.Scene, objs: list[bpy.types.Object]) -> Frame | None:
@@ -498,8 +501,8 @@ class _ReplaceWork:
                              replaced_uid=target[dp_scene.PROP_UID],
                              excluded=[[float(v) for v in z] for z in rnd.excluded])
         _remember_condition(state["id"], rnd.cond)
-        ctx = dp_scene.context_collection(rest)
-        _show_round(context, rnd.suggestions, state, rnd.frame, rest, ctx)
+        _show_round(context, rnd.suggestions, state, rnd.frame, rest,
+                    lambda: dp_scene.context_collection(rest))
 
 
 class DP_OT_replace_part(_EngineOperator, bpy.types.Operator):

@@ -305,11 +305,14 @@ def write_round(scene: bpy.types.Scene, state: dict) -> None:
 
 def select_only(context: bpy.types.Context, objs: list[bpy.types.Object],
                 active: bpy.types.Object | None) -> None:
-    for o in context.view_layer.objects:
-        if o.select_get():
-            o.select_set(False)
-    for o in objs:
-        if o.name in context.view_layer.objects:
-            o.select_set(True)
-    if active is not None and active.name in context.view_layer.objects:
-        context.view_layer.objects.active = active
+    # scene.objects, not view_layer.objects: right after removing objects the view layer's
+    # object list can hold stale (None) entries until it is resynced.
+    view_layer = context.view_layer
+    names = {o.name for o in objs}
+    for o in context.scene.objects:
+        try:
+            o.select_set(o.name in names, view_layer=view_layer)
+        except RuntimeError:  # not in this view layer (excluded collection)
+            pass
+    if active is not None and active.name in view_layer.objects:
+        view_layer.objects.active = active
