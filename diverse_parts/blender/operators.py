@@ -48,12 +48,11 @@ def _session_getter(context: bpy.types.Context) -> Callable[[], Any]:
 
 
 def _next_seed(settings, bump: bool) -> int:
-    """The seed to use (and show): random if asked, else the panel's (+1 for a reroll)."""
+    """The seed to use: random if asked, else the panel's (+1 for a reroll). It is shown in
+    the panel only once the call succeeds (see ``_EngineOperator._finish``)."""
     if settings.random_seed:
-        settings.seed = random.randrange(0, 2**31 - 1)
-    elif bump:
-        settings.seed = settings.seed + 1
-    return int(settings.seed)
+        return random.randrange(0, 2**31 - 1)
+    return int(settings.seed) + (1 if bump else 0)
 
 
 def active_suggestion(context: bpy.types.Context) -> bpy.types.Object | None:
@@ -162,6 +161,9 @@ class _EngineOperator:
         except ENGINE_ERRORS as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        seed = getattr(self, "_seed", None)
+        if seed is not None:  # show the seed used, so the round can be reproduced
+            context.scene.diverse_parts.seed = seed
         return {"FINISHED"}
 
 
@@ -239,9 +241,10 @@ class DP_OT_new_initial(_EngineOperator, bpy.types.Operator):
     def poll(cls, context):
         return context.scene is not None and cls._idle()
 
-    def prepare(self, context):
+    def prepare(self, context, seed: int | None = None):
         settings = context.scene.diverse_parts
-        seed = _next_seed(settings, bump=False)
+        seed = _next_seed(settings, bump=False) if seed is None else seed
+        self._seed = seed
         n, label, res = settings.count, settings.label, int(settings.resolution)
         # One model unit = one scene unit, centred at the cursor: a ~1 unit tall first part.
         frame = Frame(tuple(context.scene.cursor.location), 1.0)
@@ -352,8 +355,8 @@ class DP_OT_reroll(_EngineOperator, bpy.types.Operator):
         state = dp_scene.read_round(scene)
         seed = _next_seed(settings, bump=True)
         if state["kind"] == "initial":
-            op = DP_OT_new_initial.prepare
-        elif state["kind"] == "replace":
+            return DP_OT_new_initial.prepare(self, context, seed)
+        if state["kind"] == "replace":
             return _ReplaceWork.make(self, context, state["cond_uids"], state["replaced_uid"],
                                      seed)
         else:
@@ -364,7 +367,6 @@ class DP_OT_reroll(_EngineOperator, bpy.types.Operator):
             return DP_OT_suggest._work(self, context, settings, objs,
                                        _parts_for(context, objs), dp_scene.read_frame(scene),
                                        seed)
-        return op(self, context)
 
     def apply(self, context, result):
         kind = dp_scene.read_round(context.scene)["kind"]
