@@ -227,22 +227,42 @@ def test_only_one_job_at_a_time(addon):
 
 # ---- big meshes ----------------------------------------------------------------------------
 
+def _unit_grid(part, lo=None, hi=None):
+    tris = part.verts[part.faces]
+    if lo is None:
+        lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
+    tris = (tris - (lo + hi) / 2) / float((hi - lo).max())
+    return voxelize_triangles(tris, 64, *SHAPE_BOX), lo, hi
+
+
 def test_two_million_triangles_are_handled_in_bounded_time(addon):
     obj = _torus_mesh("Dense", 1000, 1000)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
     t0 = time.perf_counter()
-    part = dp_scene.part_from_object(obj, bpy.context.evaluated_depsgraph_get())
+    raw = dp_scene.part_from_object(obj, depsgraph, max_triangles=None)
     t1 = time.perf_counter()
-    assert len(part.faces) == 2_000_000
-    tris = part.verts[part.faces]
-    lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
-    tris = (tris - (lo + hi) / 2) / float((hi - lo).max())
+    grid, lo, hi = _unit_grid(raw)
     t2 = time.perf_counter()
-    grid = voxelize_triangles(tris, 64, *SHAPE_BOX)
+    part = dp_scene.part_from_object(obj, depsgraph)      # what the engine gets
     t3 = time.perf_counter()
-    print(f"\n2M triangles: Blender -> PartMesh {t1 - t0:.2f} s, voxelize {t3 - t2:.2f} s")
-    assert grid.sum() > 1000 and not grid[32, 32, 32]  # the torus hole stays empty
+    small, _, _ = _unit_grid(part, lo, hi)
+    assert len(raw.faces) == 2_000_000 and len(part.faces) < 1_000_000
+    assert grid.sum() > 1000 and not grid[32, 32, 32]      # the torus hole stays empty
+    iou = (grid & small).sum() / (grid | small).sum()
+    assert iou > 0.97                                        # simplifying changes no voxels
+    _select(obj)
+    t4 = time.perf_counter()
+    try:                            # the whole operator: trained weights suggest, untrained
+        bpy.ops.diverse_parts.suggest()   # fail only after conditioning on the mesh
+    except RuntimeError as exc:
+        assert "no usable part" in str(exc)
+    t5 = time.perf_counter()
+    print(f"\n2M triangles: Blender -> arrays {t1 - t0:.2f} s, voxelize {t2 - t1:.2f} s, "
+          f"extract + simplify to {len(part.faces)} triangles {t3 - t2:.2f} s "
+          f"(IoU {iou:.3f}); suggest operator {t5 - t4:.2f} s")
     assert t1 - t0 < 5.0
-    assert t3 - t2 < 8.0  # ~2.7 s on an idle core; generous for shared CI machines
+    assert t2 - t1 < 8.0   # ~2.2 s measured on a shared 2-core machine
+    assert t5 - t4 < 30.0
 
 
 # ---- a scripted session with the shipped chair weights -------------------------------------

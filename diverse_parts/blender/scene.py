@@ -120,14 +120,38 @@ def objects_by_uid(scene: bpy.types.Scene, uids: Iterable[str]) -> list[bpy.type
 
 # ---- Blender -> engine ---------------------------------------------------------------------
 
+MAX_TRIANGLES = 200_000   # above this a part is simplified before it reaches the engine
+CLUSTER_CELLS = 256       # vertex-clustering cells along the longest side (4 per model voxel)
+
+
+def simplify_triangles(verts: np.ndarray, faces: np.ndarray, cells: int = CLUSTER_CELLS
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex clustering: merge the vertices in each cell (at their mean, which keeps the
+    bounding box), drop collapsed triangles. Unlike dropping triangles it makes no holes, and
+    the engine voxelizes each part several times (frame, condition, label) at 64^3, so a
+    quarter voxel is far below what it can see."""
+    lo, hi = verts.min(0), verts.max(0)
+    size = float((hi - lo).max()) or 1.0
+    q = np.minimum(((verts - lo) / size * cells).astype(np.int64), cells - 1)
+    key = (q[:, 0] * (cells + 1) + q[:, 1]) * (cells + 1) + q[:, 2]
+    uniq, inverse = np.unique(key, return_inverse=True)
+    count = np.bincount(inverse, minlength=len(uniq)).astype(np.float64)
+    merged = np.stack([np.bincount(inverse, verts[:, k], len(uniq)) for k in range(3)], 1)
+    merged /= count[:, None]
+    f = inverse[faces]
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    return merged, f[keep]
+
 def check_part_object(obj: bpy.types.Object) -> None:
     if obj.type != "MESH":
         raise AssemblyError(f"{obj.name!r} is a {obj.type.lower()} object; select mesh objects "
                             f"for the assembly")
 
 
-def part_from_object(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> PartMesh:
-    """The evaluated mesh (modifiers applied) as world-space triangles."""
+def part_from_object(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph,
+                     max_triangles: int | None = MAX_TRIANGLES) -> PartMesh:
+    """The evaluated mesh (modifiers applied) as world-space triangles (simplified above
+    ``MAX_TRIANGLES``)."""
     check_part_object(obj)
     ob_eval = obj.evaluated_get(depsgraph)
     mesh = ob_eval.to_mesh()
@@ -145,8 +169,11 @@ def part_from_object(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> P
         ob_eval.to_mesh_clear()
     m = np.array(ob_eval.matrix_world, dtype=np.float64)
     verts = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    faces = tri.reshape(-1, 3)
+    if max_triangles is not None and len(faces) > max_triangles:
+        verts, faces = simplify_triangles(verts, faces)
     label = obj.get(PROP_LABEL)
-    return PartMesh(verts, tri.reshape(-1, 3), label if isinstance(label, str) else None,
+    return PartMesh(verts, faces, label if isinstance(label, str) else None,
                     obj.name)
 
 
