@@ -64,7 +64,19 @@ def _demo(argv: list[str]) -> int:
     return demo_main(argv)
 
 
-COMMANDS = {"bench": _bench, "demo": _demo}
+def _generate(argv: list[str]) -> int:
+    from .cli import generate_main
+
+    return generate_main(argv)
+
+
+def _reroll(argv: list[str]) -> int:
+    from .cli import reroll_main
+
+    return reroll_main(argv)
+
+
+COMMANDS = {"bench": _bench, "demo": _demo, "generate": _generate, "reroll": _reroll}
 
 
 def main(argv: list[str] | None = None) -> int:
