@@ -183,6 +183,87 @@ def test_world_space_evaluated_geometry(addon):
     assert part.verts[:, 0].max() > 5.5
 
 
+# ---- showing, picking, adopting, undoing (engine-free suggestions) ----------------------
+
+def _shown_round(scene, seat, n=3):
+    """Suggestions shown by the operators' own code path, made from known boxes."""
+    from diverse_parts.blender import operators
+    from diverse_parts.engine.assembly import Frame
+    from diverse_parts.engine.pipeline import Suggestion
+
+    uids = dp_scene.set_assembly(scene, [seat])
+    sugs = []
+    for i, label in enumerate(("back", "legs", "arms")[:n]):
+        v = np.array([[x, y, z] for x in (-.5, .5) for y in (-.5, .5) for z in (-.5, .5)])
+        v = v * (0.2, 0.8, 0.6) + (0.1 * i, 0.4, 0.4)
+        f = np.array([(0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5), (0, 4, 5), (0, 5, 1),
+                      (2, 3, 7), (2, 7, 6), (0, 2, 6), (0, 6, 4), (1, 5, 7), (1, 7, 3)])
+        sugs.append(Suggestion(v, f, label, 0.9, np.full(128, 0.1 * i, np.float32), 0.5,
+                               np.zeros(3)))
+    state = operators._round_state("suggest", scene.diverse_parts, 0, n, uids)
+    operators._show_round(bpy.context, sugs, state, Frame((0.0, 0.0, 0.0), 1.0), [seat],
+                          lambda: dp_scene.get_collection(scene, dp_scene.ASSEMBLY))
+    return sugs
+
+
+def test_show_pick_adopt_undo_clear(addon):
+    scene = addon
+    seat = _box("Seat")
+    sugs = _shown_round(scene, seat)
+    shown = _suggestions()
+    assert [dp_scene.suggestion_info(o)["label"] for o in shown] == ["back", "legs", "arms"]
+    coll = bpy.data.collections[dp_scene.SUGGESTIONS]
+    assert coll.name in scene.collection.children
+    inst = [o for o in coll.objects if dp_scene.is_instance(o)]
+    assert len(inst) == 3 and all(o.instance_type == "COLLECTION" and o.instance_collection
+                                  == bpy.data.collections[dp_scene.ASSEMBLY] for o in inst)
+    offsets = [np.array(dp_scene.suggestion_info(o)["offset"]) for o in shown]
+    assert all(off[0] > 1.0 for off in offsets) and offsets[0][0] < offsets[1][0]
+    for o, i in zip(inst, range(3)):  # each instance sits in its suggestion's slot
+        assert np.allclose(o.location, offsets[i])
+    # a click in the list selects and activates that suggestion
+    scene.diverse_parts.suggestion_index = dp_scene.list_index(shown[2])
+    assert bpy.context.view_layer.objects.active == shown[2] and shown[2].select_get()
+    assert not seat.select_get()
+    # adopt the "legs": at its true place, named and coloured by label, the rest removed
+    bpy.context.view_layer.objects.active = shown[1]
+    bpy.ops.ed.undo_push(message="shown")
+    assert bpy.ops.diverse_parts.adopt("EXEC_DEFAULT", True) == {"FINISHED"}
+    parts = dp_scene.assembly_objects(scene)
+    assert sorted(o.name for o in parts) == ["Seat", "legs"]
+    legs = bpy.data.objects["legs"]
+    assert np.allclose(_bbox(legs)[0], sugs[1].verts.min(0), atol=1e-5)
+    assert legs.active_material.name == "DP legs"
+    assert dp_scene.PROP_SUGGESTION not in legs.keys() and legs[dp_scene.PROP_LABEL] == "legs"
+    assert isinstance(legs.get(dp_scene.PROP_UID), str)
+    assert not _suggestions() and not len(bpy.data.collections[dp_scene.SUGGESTIONS].objects)
+    assert dp_scene.read_round(scene) is None
+    assert legs.select_get() and bpy.data.objects["Seat"].select_get()  # ready to suggest
+    # Ctrl-Z brings the suggestions back
+    bpy.ops.ed.undo()
+    assert len(_suggestions()) == 3
+    assert [o.name for o in dp_scene.assembly_objects(bpy.context.scene)] == ["Seat"]
+    assert dp_scene.read_round(bpy.context.scene)["kind"] == "suggest"
+    # clear removes suggestions and instances, nothing else
+    assert bpy.ops.diverse_parts.clear() == {"FINISHED"}
+    assert not _suggestions() and "Seat" in bpy.data.objects
+    assert not len(bpy.data.collections[dp_scene.SUGGESTIONS].objects)
+
+
+def test_renamed_and_moved_parts_stay_in_the_assembly(addon):
+    seat = _box("Seat")
+    _shown_round(addon, seat, n=1)
+    uid = seat[dp_scene.PROP_UID]
+    seat.name = "My seat"
+    seat.location.x += 3
+    assert [o.name for o in dp_scene.objects_by_uid(addon, [uid])] == ["My seat"]
+    dup = seat.copy()                 # a duplicate copies the id: it gets its own on joining
+    dup.data = seat.data.copy()
+    addon.collection.objects.link(dup)
+    uids = dp_scene.set_assembly(addon, [seat, dup])
+    assert len(set(uids)) == 2 and uids[0] == uid
+
+
 # ---- the job runner: cancel during a real engine call -------------------------------------
 
 def test_cancel_stops_a_real_engine_call_and_changes_nothing(addon, weights_dir):
@@ -339,6 +420,9 @@ def test_scripted_session(addon, tmp_path):
     other = bpy.data.objects[legs_like]
     assert np.allclose(np.array(other.matrix_world), other_m)
     assert np.allclose(np.array([v.co for v in other.data.vertices]), other_co)
+    seed = bpy.context.scene.diverse_parts.seed
+    assert bpy.ops.diverse_parts.reroll() == {"FINISHED"}        # all again, a new seed
+    assert bpy.context.scene.diverse_parts.seed == seed + 1 and _suggestions()
     assert bpy.ops.diverse_parts.clear() == {"FINISHED"}
 
     # save, reload, suggest again (state from custom properties; condition rebuilt)

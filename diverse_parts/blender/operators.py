@@ -128,6 +128,8 @@ class _EngineOperator:
         if event.type == "ESC" and event.value == "PRESS":
             job.cancel()
             return {"RUNNING_MODAL"}
+        if event.type == "Z" and (event.ctrl or event.oskey):
+            return {"RUNNING_MODAL"}  # no undo mid-job: the result is applied to this state
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         context.window_manager.progress_update(int(job.fraction * 100))
@@ -646,6 +648,23 @@ class DP_OT_cancel(bpy.types.Operator):
         if job is not None:
             job.cancel()
         return {"FINISHED"}
+
+
+@bpy.app.handlers.persistent
+def _cancel_on_load(*_args) -> None:
+    """Loading another file while a job runs: cancel it (its result would have no home)."""
+    job = jobs.current()
+    if job is not None:
+        job.cancel()
+
+
+def register_extra() -> None:
+    bpy.app.handlers.load_pre.append(_cancel_on_load)
+
+
+def unregister_extra() -> None:
+    if _cancel_on_load in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.remove(_cancel_on_load)
 
 
 classes = (DP_OT_new_initial, DP_OT_suggest, DP_OT_reroll, DP_OT_reroll_one,

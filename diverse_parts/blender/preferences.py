@@ -28,6 +28,12 @@ def session_options(context: bpy.types.Context | None = None) -> dict:
                                                addon_package())}
 
 
+def _default_n_changed(self, context: bpy.types.Context) -> None:
+    settings = getattr(context.scene, "diverse_parts", None) if context.scene else None
+    if settings is not None:
+        settings.count = self.default_n
+
+
 class DP_AddonPreferences(bpy.types.AddonPreferences):
     bl_idname = addon_package()
 
@@ -48,6 +54,8 @@ class DP_AddonPreferences(bpy.types.AddonPreferences):
     )
     default_n: bpy.props.IntProperty(  # type: ignore[valid-type]
         name="Default Suggestions", default=4, min=1, max=16,
+        description="How many suggestions to show; changing it also sets the current scene's",
+        update=_default_n_changed,
     )
 
     def draw(self, context: bpy.types.Context) -> None:

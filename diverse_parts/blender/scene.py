@@ -186,8 +186,9 @@ def label_material(label: str) -> bpy.types.Material:
         mat = bpy.data.materials.new(name)
         rgb = LABEL_COLOURS.get(label, (0.6, 0.6, 0.6))
         mat.diffuse_color = (*rgb, 1.0)   # viewport / Workbench colour
-        mat.use_nodes = True
-        bsdf = mat.node_tree.nodes.get("Principled BSDF")
+        if bpy.app.version < (5, 0, 0):  # 5.0 materials always have nodes (use_nodes deprecated)
+            mat.use_nodes = True
+        bsdf = mat.node_tree.nodes.get("Principled BSDF") if mat.node_tree else None
         if bsdf is not None:
             bsdf.inputs["Base Color"].default_value = (*rgb, 1.0)
     return mat
