@@ -1,0 +1,148 @@
+"""Smoke tests of the evaluation pieces on a tiny box-chair dataset (seconds, no weights);
+with shipped chair weights and data, a 3-shape run of the CLI."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from diverse_parts.engine.models.pcn import PartAutoencoder
+from tests.meshes import cube
+from weights_tools import baselines as B
+from weights_tools import evaluate as E
+from weights_tools.dataset import load_dataset, preprocess
+from weights_tools.shapes import Part, Shape
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def box(lo, hi):
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    v, f = cube(size=1.0)
+    return (v + 0.5) * (hi - lo) + lo, f
+
+
+def chair(i: int) -> Shape:
+    w, h = 0.4 + 0.04 * i, 1.2 + 0.05 * (i % 3)
+    parts = [Part("seat", *box((-w, -0.5, 0.4), (w, 0.5, 0.6))),
+             Part("back", *box((-w, 0.3, 0.6), (w, 0.5, h))),
+             Part("legs", *box((-w, -0.5, 0.0), (w, 0.5, 0.4)))]
+    if i % 2:
+        parts.append(Part("arms", *box((-w, -0.4, 0.6), (-w + 0.15, 0.2, 0.9))))
+    return Shape(f"box_{i}", "chair", parts)
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    d = tmp_path_factory.mktemp("evalds")
+    preprocess([chair(i) for i in range(10)], "chair", d, samples=256, seed=1, progress=False)
+    return load_dataset(d)
+
+
+@pytest.fixture(scope="module")
+def bank(ds):
+    return E.build_bank(ds, n_pairs=20)
+
+
+def placed_parts(ds, parts):
+    out = []
+    for p in parts:
+        v, f = ds.part_mesh(p)
+        out.append(E.Placed(np.asarray(v, np.float64), f, ds.label_name(p), float(ds.scale[p]),
+                            np.asarray(ds.translation[p], np.float64)))
+    return out
+
+
+def test_initial_part_is_first_label(ds):
+    for s in range(len(ds)):
+        assert ds.label_name(E.initial_part(ds, s)) == "seat"
+
+
+def test_round_of_true_parts(ds, bank):
+    s = int(ds.test_shapes[0])
+    seat = E.initial_part(ds, s)
+    others = [p for p in ds.parts_of_shape(s) if p != seat]
+    r = E.score_round(placed_parts(ds, others), ds.placed_grids(seat), bank, seed=0)
+    assert r["empty"] == 0 and r["ed"] > 0 and r["cd"] > 0 and r["emd"] > 0
+    assert r["sd"] == len(others)          # true parts carry distinct labels
+    assert r["pq"] == len(others)          # true parts touch the seat, barely overlap it
+    assert r["vq"] == len(others)          # a real test part is its own nearest real part
+
+
+def test_identical_suggestions_are_not_diverse(ds, bank):
+    s = int(ds.test_shapes[0])
+    seat = E.initial_part(ds, s)
+    back = [p for p in ds.parts_of_shape(s) if ds.label_name(p) == "back"][0]
+    r = E.score_round(placed_parts(ds, [back] * 3), ds.placed_grids(seat), bank, seed=0)
+    assert r["ed"] == 0 and r["cd"] == pytest.approx(0, abs=1e-12) and r["vd"] == 0
+    assert r["sd"] == 1
+    summary = E.summarise_rounds([r, {"empty": 4, "error": "x"}], 4)
+    assert summary["failed_rounds"] == 1 and summary["sd"] == 0.5
+
+
+def test_retrieval_synthesis_and_training_set_scores(ds):
+    torch.manual_seed(0)
+    retr = B.Retrieval(ds, PartAutoencoder().eval())
+    got = retr.query(ds.placed_grids(E.initial_part(ds, int(ds.test_shapes[0]))), 3,
+                     exclude_labels={"seat"})
+    assert len(got) == 3 and all(g.label != "seat" for g in got)
+    parts = retr.synthesize(3, seed=0)
+    assert len(parts) == 3 and len({ds.label_name(p) for p in parts}) == 3
+    ctx = E.synth_context(ds, ds.test_shapes)
+    gen = E.synth_retrieval(retr, ds, ds.test_shapes)
+    res = E.score_synthesis(gen, ctx)
+    assert 0 <= res["cov_pct"] <= 100 and res["mmd_e3"] >= 0 and 0 <= res["nna_pct"] <= 100
+    same = E.score_synthesis(ctx.test, ctx)   # the test set against itself
+    assert same["cov_pct"] == 100 and same["mmd_e3"] == pytest.approx(0, abs=1e-9)
+
+
+def test_shape_ae_baseline_roundtrip(ds, tmp_path):
+    cfg = B.ShapeAEConfig(channels=(4, 8, 16, 16), latent_dim=8)
+    model, info = B.train_shape_ae(ds, seconds=0.5, cfg=cfg, log=lambda m: None)
+    assert info["epochs"] >= 1
+    B.save_baseline(tmp_path, "shape_ae", model, cfg, info)
+    loaded, extra = B.load_shape_ae(tmp_path)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k])
+    meshes, empty = B.sample_shape_meshes(loaded, 2, seed=0, max_tries=1)
+    assert len(meshes) + empty >= 2
+
+
+def test_report_replaces_only_its_section(tmp_path):
+    path = tmp_path / "RESULTS.md"
+    path.write_text("# Results\n\nkeep me\n\n<!-- eval:chair:begin -->\nold\n"
+                    "<!-- eval:chair:end -->\n\ntail stays\n")
+    r = {"n": 2, "weights": "w", "data": "d", "command": "cmd", "psns": ["cimle", "cgan"],
+         "timings_s": {"total": 60.0},
+         "diversity": {"cimle": {"ed": 1.0, "cd_e2": 2.0, "emd_e2": 1.0, "vd": 3, "sd": 2.5,
+                                 "vq": 3, "pq": 3.6, "empty_suggestions": 0, "failed_rounds": 0},
+                       "cgan": {"ed": 0.5, "cd_e2": 1.0, "emd_e2": 0.5, "vd": 1, "sd": 1,
+                                "vq": 3, "pq": 3, "empty_suggestions": 0, "failed_rounds": 0}}}
+    E.update_results(path, "chair", r)
+    text = path.read_text()
+    assert "keep me" in text and "tail stays" in text and "old" not in text
+    assert text.count("<!-- eval:chair:begin -->") == 1
+    assert "cimle pairwise CD > cGAN's: met" in text and "cddpm pairwise CD" in text
+    E.update_results(path, "guitar", r)
+    assert "<!-- eval:guitar:end -->" in path.read_text() and "keep me" in path.read_text()
+
+
+WEIGHTS = ROOT / "diverse_parts" / "weights" / "chair"
+DATA = ROOT / "data" / "chair"
+
+
+@pytest.mark.skipif(not ((WEIGHTS / "manifest.json").is_file()
+                         and (DATA / "meta.json").is_file()),
+                    reason="needs shipped chair weights and data/chair")
+def test_cli_on_three_shapes(tmp_path):
+    out = tmp_path / "out.json"
+    rc = E.main(["--category", "chair", "--weights", str(WEIGHTS), "--data", str(DATA),
+                 "--json", str(out), "--n", "3", "--psn", "cimle",
+                 "--sections", "diversity,placement", "--retrieval-pairs-per-shape", "2"])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["diversity"]["cimle"]["rounds"] == 3
+    assert r["placement"]["shapes"] == 3

@@ -1,0 +1,739 @@
+"""The paper's evaluation, reproducible from one command per category::
+
+    python -m weights_tools evaluate --category chair --weights diverse_parts/weights/chair \\
+        --data data/chair --json out.json [--report] [--quick] [--train-baselines]
+
+Sections (``--quick``: 10 instead of 100 items everywhere):
+
+1. **Suggestion diversity** (paper Table 1): for each of N test shapes its initial part (the
+   part with the first label of the category's label order present: seat / body), given in the
+   TRUE shape frame (``Frame((0,0,0), 1)``); 4 suggestions per PSN (seed = shape rank). Every
+   suggestion mesh is voxelized at 64^3 in the shape frame; mean pairwise ED of the grids, and
+   CD / EMD (x 10^2) of their occupied-voxel points rescaled into the unit sphere.
+2. **Automatic stand-ins for the human counts** (paper Table 2), each a count out of 4 per
+   initial part, averaged (see ``round_counts``).
+3. **Shape synthesis** (paper Table 3): N shapes per PSN by ``Session.synthesize`` (the k-th
+   shape has as many parts as the k-th test shape), 2048 area-weighted surface points on the
+   union of part meshes; every shape (generated and test) normalised alike: bounding box
+   centred, longest side 1 (the shape frame). COV %, MMD x 10^3, JSD x 10^2, 1-NNA %, novelty.
+4. **Placement check** on N test shapes: every part placed by the localiser from the
+   reconstruction of its own normalised grid, geometry-only head vs assembly-aware head (whose
+   context is the union of the shape's other ground-truth parts).
+
+Baselines (``weights_tools.baselines``): part retrieval, a whole-shape voxel AE + latent
+Gaussian (IM-NET stand-in), and the training set itself.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from diverse_parts.engine import weights as engine_weights
+from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
+from diverse_parts.engine.models.pcn import prepare_volume
+from diverse_parts.engine.voxelize import VoxelizeError, voxelize
+
+from . import baselines as B
+from . import metrics as M
+from .dataset import load_dataset, surface_samples
+
+GRID = 64
+N_SUGGESTIONS = 4
+N_FULL, N_QUICK = 100, 10
+SURFACE_POINTS = 2048
+PART_POINTS = 1024          # subsample of voxel points for part-bank CDs (VQ, VD threshold)
+PREFILTER_K = 8             # bank candidates kept by the cheap grid prefilter before exact CD
+NOVELTY_POINTS = 512
+NOVELTY_CANDIDATES = 20
+# Thresholds, each from the real data itself (see the functions that use them):
+VD_PERCENTILE = 5           # near-duplicate: closer than 95 % of pairs of real same-label parts
+VQ_PERCENTILE = 95          # good quality: as close to a real part as 95 % of real parts are
+COPY_PERCENTILE = 5         # near-copy: closer to train than 95 % of test shapes are
+MAX_OVERLAP = 0.10          # positioning: at most 10 % of the part's volume inside the assembly
+BOX_TOLERANCE = 1.0 / GRID  # positioning: one shape voxel outside [-0.5, 0.5]^3 is tolerated
+MISPLACED_T = 0.05          # placement check: translation error > 5 % of the shape extent (1)
+MISPLACED_S = 0.15          # placement check: scale error > 15 %
+BASELINE_SECONDS = 180.0
+
+
+def log(msg: str) -> None:
+    print(f"[evaluate] {msg}", file=sys.stderr, flush=True)
+
+
+# ---- shared helpers ---------------------------------------------------------------------------
+
+def open_session(category: str, weights: str | Path):
+    """A Session on the bundle at ``weights`` (the category folder, or a folder holding it)."""
+    from diverse_parts.engine.session import Session
+
+    w = Path(weights)
+    if (w / "manifest.json").is_file() and w.name == category:
+        return Session(category, weights_dir=w.parent)
+    if (w / category / "manifest.json").is_file():
+        return Session(category, weights_dir=w)
+    raise engine_weights.WeightsError(f"{w}: no manifest.json for category {category!r}")
+
+
+def normalise_points(p: np.ndarray) -> np.ndarray:
+    """Bounding box centred at the origin, longest side 1 (the shape frame)."""
+    lo, hi = p.min(0), p.max(0)
+    return (p - (lo + hi) / 2) / float((hi - lo).max())
+
+
+def shape_points(meshes: list[tuple[np.ndarray, np.ndarray]], seed: int) -> np.ndarray:
+    pts = surface_samples(meshes, SURFACE_POINTS, np.random.default_rng(seed))
+    return normalise_points(pts)
+
+
+def voxel_grid(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """64^3 solid grid over [-0.5, 0.5]^3 (empty when the mesh encloses no voxel centre)."""
+    try:
+        return voxelize(verts, faces, GRID, (-0.5,) * 3, (0.5,) * 3, allow_empty=True)
+    except VoxelizeError:
+        return np.zeros((GRID,) * 3, bool)
+
+
+def part_frame_points(grid: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
+    """Voxel centres of a part-frame grid (no rescaling), at most PART_POINTS of them."""
+    idx = np.argwhere(grid)
+    if len(idx) == 0:
+        return None
+    pts = (idx + 0.5) / grid.shape[0] - 0.5
+    return pts[rng.choice(len(pts), PART_POINTS, replace=False)] if len(pts) > PART_POINTS else pts
+
+
+def coarse(grid: np.ndarray) -> np.ndarray:
+    """16^3 occupancy fractions, flattened: the cheap prefilter descriptor."""
+    return prepare_volume(grid, 16)[0, 0].numpy().reshape(-1)
+
+
+def initial_part(ds, shape: int) -> int:
+    """The part of ``shape`` whose label comes first in the label order (seat, body)."""
+    return min(ds.parts_of_shape(shape), key=lambda p: (int(ds.label[p]), p))
+
+
+# ---- real-part bank: thresholds for the human-count stand-ins -------------------------------
+
+@dataclass
+class PartBank:
+    """Normalised test parts per label: part-frame points and coarse descriptors."""
+    points: dict[str, list[np.ndarray]]
+    coarse: dict[str, np.ndarray]
+    vq_threshold: dict[str, float]   # per label, CD in the part frame
+    vd_threshold: float              # CD on unit-sphere voxel points
+
+    def nearest(self, label: str, pts: np.ndarray, desc: np.ndarray, skip: int = -1) -> float:
+        """CD to the nearest bank part of ``label`` (exact CD on the PREFILTER_K candidates
+        nearest by the coarse descriptor)."""
+        bank = self.coarse.get(label)
+        if bank is None or len(bank) == 0:
+            return float("inf")
+        d = ((bank - desc) ** 2).sum(1)
+        if 0 <= skip < len(d):
+            d[skip] = np.inf
+        cand = [int(k) for k in np.argsort(d)[:PREFILTER_K] if np.isfinite(d[k])]
+        if not cand:
+            return float("inf")
+        return float(M.chamfer_matrix([pts], [self.points[label][k] for k in cand]).min())
+
+
+def build_bank(ds, n_pairs: int = 300, seed: int = 0) -> PartBank:
+    rng = np.random.default_rng(seed)
+    points: dict[str, list] = {}
+    descs: dict[str, list] = {}
+    sphere: dict[str, list] = {}
+    for p in ds.split_parts("test"):
+        g = ds.part_grids(int(p))
+        pts = part_frame_points(g, rng)
+        if pts is None:
+            continue
+        lb = ds.label_name(int(p))
+        points.setdefault(lb, []).append(pts)
+        descs.setdefault(lb, []).append(coarse(g))
+        sp = M.grid_to_points(g)
+        sphere.setdefault(lb, []).append(sp[rng.choice(len(sp), min(len(sp), PART_POINTS),
+                                                       replace=False)])
+    coarse_arr = {lb: np.stack(v) for lb, v in descs.items()}
+    bank = PartBank(points, coarse_arr, {}, 0.0)
+    # VQ: leave-one-out nearest real same-label part, per label, its 95th percentile.
+    for lb in points:
+        nn = [bank.nearest(lb, points[lb][i], coarse_arr[lb][i], skip=i)
+              for i in range(len(points[lb]))]
+        nn = [v for v in nn if np.isfinite(v)]
+        bank.vq_threshold[lb] = float(np.percentile(nn, VQ_PERCENTILE)) if nn else float("inf")
+    # VD: CD (unit-sphere voxel points) of random pairs of distinct same-label real parts.
+    cds = []
+    labels = [lb for lb in sphere if len(sphere[lb]) > 1]
+    for _ in range(n_pairs if labels else 0):
+        lb = labels[rng.integers(len(labels))]
+        i, j = rng.choice(len(sphere[lb]), 2, replace=False)
+        cds.append(float(M.chamfer_matrix([sphere[lb][i]], [sphere[lb][j]])[0, 0]))
+    bank.vd_threshold = float(np.percentile(cds, VD_PERCENTILE)) if cds else 0.0
+    return bank
+
+
+# ---- 1-2. suggestion diversity and the human-count stand-ins --------------------------------
+
+@dataclass
+class Placed:
+    """One suggested part in the shape frame, with its placement (x = s q + t)."""
+    verts: np.ndarray
+    faces: np.ndarray
+    label: str
+    s: float
+    t: np.ndarray
+
+
+def round_counts(sugg: list[Placed], grids: list[np.ndarray], sphere_cd: np.ndarray,
+                 asm: np.ndarray, bank: PartBank, rng: np.random.Generator) -> dict:
+    """Counts out of len(sugg) for one round:
+
+    - VD (visual diversity): suggestions whose smallest CD (unit-sphere voxel points) to any
+      other suggestion of the round exceeds ``bank.vd_threshold`` (the 5th percentile of the CD
+      between two distinct real test parts of the same label): not a near-duplicate.
+    - SD (semantic diversity): number of distinct labels (the engine's classifier) among them.
+    - VQ (visual quality): suggestions whose part-frame voxel points are within the label's
+      ``bank.vq_threshold`` CD of some real test part of the same label (the 95th percentile of
+      the real parts' own leave-one-out nearest-neighbour CD).
+    - PQ (positioning quality): the placed part touches the assembly (within one voxel at
+      64^3), at most MAX_OVERLAP of its voxels lie inside the assembly, and its mesh stays in
+      [-0.5, 0.5]^3 up to BOX_TOLERANCE.
+    """
+    k = len(sugg)
+    off = sphere_cd + np.diag(np.full(k, np.inf))
+    vd = int((off.min(1) > bank.vd_threshold).sum()) if k > 1 else k
+    sd = len({s.label for s in sugg})
+    vq = 0
+    near = ndimage.binary_dilation(asm, iterations=1)
+    pq = 0
+    for s, g in zip(sugg, grids):
+        pg = voxel_grid((s.verts - s.t) / s.s, s.faces)
+        pts = part_frame_points(pg, rng)
+        if pts is not None and bank.nearest(s.label, pts, coarse(pg)) <= bank.vq_threshold.get(
+                s.label, -1.0):
+            vq += 1
+        vol = int(g.sum())
+        inside = bool(np.abs(s.verts).max() <= 0.5 + BOX_TOLERANCE) if len(s.verts) else False
+        if vol and (g & near).any() and (g & asm).sum() <= MAX_OVERLAP * vol and inside:
+            pq += 1
+    return {"vd": vd, "sd": sd, "vq": vq, "pq": pq}
+
+
+def score_round(sugg: list[Placed], asm: np.ndarray, bank: PartBank, seed: int) -> dict:
+    """Pairwise ED / CD / EMD of one round and its counts."""
+    rng = np.random.default_rng(seed)
+    grids = [voxel_grid(s.verts, s.faces) for s in sugg]
+    keep = [i for i, g in enumerate(grids) if g.any()]
+    out = {"empty": len(sugg) - len(keep)}
+    if len(keep) < 2:
+        return out
+    g = np.stack([grids[i] for i in keep])
+    pts = [M.grid_to_points(x) for x in g]
+    cd = M.chamfer_matrix(pts, pts, same=True)
+    em = np.zeros_like(cd)
+    for i in range(len(pts)):
+        for j in range(i + 1, len(pts)):
+            em[i, j] = em[j, i] = M.emd(pts[i], pts[j], rng=rng)
+    out.update(ed=M.mean_pairwise(M.pairwise_grid_ed(g)), cd=M.mean_pairwise(cd),
+               emd=M.mean_pairwise(em))
+    out.update(round_counts([sugg[i] for i in keep], list(g), cd, asm, bank, rng))
+    return out
+
+
+def summarise_rounds(rounds: list[dict], n_sugg: int) -> dict:
+    ok = [r for r in rounds if "ed" in r]
+    res = {"rounds": len(rounds), "scored_rounds": len(ok),
+           "empty_suggestions": int(sum(r["empty"] for r in rounds)),
+           "failed_rounds": int(sum(1 for r in rounds if r.get("error")))}
+    if ok:
+        res.update(ed=float(np.mean([r["ed"] for r in ok])),
+                   cd_e2=100 * float(np.mean([r["cd"] for r in ok])),
+                   emd_e2=100 * float(np.mean([r["emd"] for r in ok])))
+        for key in ("vd", "sd", "vq", "pq"):
+            # An unscored (failed/empty) suggestion counts 0: the averages stay out of n_sugg.
+            res[key] = float(np.mean([r.get(key, 0) for r in rounds]))
+    return res
+
+
+def psn_rounds(session, ds, shapes: np.ndarray, psn: str, bank: PartBank) -> list[dict]:
+    rounds = []
+    for rank, sh in enumerate(shapes):
+        p = initial_part(ds, int(sh))
+        v, f = ds.part_mesh(p)
+        asm = Assembly([PartMesh(v, f, label=ds.label_name(p))], frame=Frame((0.0, 0.0, 0.0), 1.0))
+        try:
+            rnd = session.suggest(asm, n=N_SUGGESTIONS, model=psn, seed=rank)
+        except AssemblyError as exc:
+            rounds.append({"empty": N_SUGGESTIONS, "error": str(exc)})
+            continue
+        sugg = [Placed(s.verts, s.faces, s.label, s.scale, np.asarray(s.translation))
+                for s in rnd.suggestions]
+        rounds.append(score_round(sugg, ds.placed_grids(p), bank, rank))
+    return rounds
+
+
+def retrieval_rounds(retr: B.Retrieval, ds, shapes: np.ndarray, bank: PartBank) -> list[dict]:
+    rounds = []
+    for rank, sh in enumerate(shapes):
+        p = initial_part(ds, int(sh))
+        asm = ds.placed_grids(p)
+        got = retr.query(asm, N_SUGGESTIONS, exclude_labels={ds.label_name(p)})
+        sugg = []
+        for r in got:
+            v, f = ds.part_mesh(r.part)
+            sugg.append(Placed(np.asarray(v, np.float64), f, r.label, float(ds.scale[r.part]),
+                               np.asarray(ds.translation[r.part], np.float64)))
+        rounds.append(score_round(sugg, asm, bank, rank))
+    return rounds
+
+
+# ---- 3. shape synthesis -----------------------------------------------------------------------
+
+def synth_psn(session, ds, shapes: np.ndarray, psn: str) -> tuple[np.ndarray, int]:
+    """Point sets of synthesized shapes; the k-th has the k-th test shape's part count."""
+    out, failed = [], 0
+    for k, sh in enumerate(shapes):
+        n_parts = len(ds.parts_of_shape(int(sh)))
+        try:
+            leaf = session.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn)[0]
+        except AssemblyError:
+            failed += 1
+            continue
+        out.append(shape_points([(s.verts, s.faces) for s in leaf.parts], seed=k))
+    return np.stack(out) if out else np.zeros((0, SURFACE_POINTS, 3)), failed
+
+
+def synth_retrieval(retr: B.Retrieval, ds, shapes: np.ndarray) -> np.ndarray:
+    out = []
+    for k, sh in enumerate(shapes):
+        parts = retr.synthesize(len(ds.parts_of_shape(int(sh))), seed=k)
+        out.append(shape_points([ds.part_mesh(p) for p in parts], seed=k))
+    return np.stack(out)
+
+
+def test_points(ds, shapes: np.ndarray) -> np.ndarray:
+    return np.stack([normalise_points(ds.surface_points[int(s)].astype(np.float64))
+                     for s in shapes])
+
+
+def novelty_matrix(gen: np.ndarray, train: np.ndarray, gen_desc: np.ndarray,
+                   train_desc: np.ndarray) -> np.ndarray:
+    """CD (NOVELTY_POINTS-point subsets) from each generated shape to its NOVELTY_CANDIDATES
+    nearest training shapes by a 16^3 point-density descriptor; inf elsewhere."""
+    d = np.full((len(gen), len(train)), np.inf)
+    for i in range(len(gen)):
+        cand = np.argsort(((train_desc - gen_desc[i]) ** 2).sum(1))[:NOVELTY_CANDIDATES]
+        d[i, cand] = M.chamfer_matrix(gen[i:i + 1], train[cand])[0]
+    return d
+
+
+def density(points: np.ndarray, res: int = 16) -> np.ndarray:
+    """Per-shape point histogram over a res^3 grid of [-0.5, 0.5]^3, flattened, normalised."""
+    idx = np.clip(((points + 0.5) * res).astype(int), 0, res - 1)
+    flat = (idx[..., 0] * res + idx[..., 1]) * res + idx[..., 2]
+    out = np.zeros((len(points), res ** 3))
+    for i, f in enumerate(flat):
+        out[i] = np.bincount(f, minlength=res ** 3) / len(f)
+    return out
+
+
+@dataclass
+class SynthContext:
+    test: np.ndarray
+    train: np.ndarray          # NOVELTY_POINTS-point subsets of training shapes
+    train_desc: np.ndarray
+    copy_threshold: float
+    test_nn: np.ndarray
+    nna_ref: np.ndarray | None = None
+
+
+def synth_context(ds, test_shapes: np.ndarray, seed: int = 0) -> SynthContext:
+    test = test_points(ds, test_shapes)
+    train_full = test_points(ds, ds.train_shapes)
+    train = M.subsample_sets(train_full, NOVELTY_POINTS, seed)
+    train_desc = density(train_full)
+    test_s = M.subsample_sets(test, NOVELTY_POINTS, seed)
+    nn = novelty_matrix(test_s, train, density(test), train_desc).min(1)
+    return SynthContext(test, train, train_desc, float(np.percentile(nn, COPY_PERCENTILE)), nn)
+
+
+def score_synthesis(gen: np.ndarray, ctx: SynthContext, seed: int = 0) -> dict:
+    if len(gen) < 2:
+        return {"shapes": int(len(gen))}
+    m, mats = M.set_metrics(gen, ctx.test, d_rr_nna=ctx.nna_ref, seed=seed)
+    ctx.nna_ref = mats["nna_ref_ref"]
+    gen_s = M.subsample_sets(gen, NOVELTY_POINTS, seed)
+    nov = M.novelty(novelty_matrix(gen_s, ctx.train, density(gen), ctx.train_desc),
+                    ctx.copy_threshold)
+    return {"shapes": int(len(gen)), **m.scaled(),
+            "novelty_mean_nn_e3": 1e3 * float(nov.nearest.mean()),
+            "copy_pct": 100 * nov.copy_fraction}
+
+
+# ---- 4. placement check -----------------------------------------------------------------------
+
+@torch.no_grad()
+def placement_check(session, ds, shapes: np.ndarray) -> dict:
+    """Shapes with a misplaced part (translation error > MISPLACED_T, or |s / s_gt - 1| >
+    MISPLACED_S), per head; a part's input is the AE reconstruction of its normalised grid."""
+    models = session.models
+    heads = {"geometry_only": (models.localizer_geometry, False)}
+    aware = load_aware_localizer(session)
+    if aware is not None:
+        heads["assembly_aware"] = (aware, True)
+    res = {name: {"shapes_misplaced": 0, "parts_misplaced": 0, "t_err_mean": 0.0,
+                  "s_err_mean": 0.0} for name in heads}
+    n_parts = 0
+    for sh in shapes:
+        parts = np.asarray(list(ds.parts_of_shape(int(sh))))
+        vol = prepare_volume(ds.part_grids(parts))
+        recon = torch.sigmoid(models.autoencoder.decode(models.autoencoder.encode(vol)))
+        placed = ds.placed_grids(parts)
+        ctx = np.stack([placed[np.arange(len(parts)) != j].any(0) for j in range(len(parts))])
+        y = models.autoencoder.encode(prepare_volume(ctx))
+        s_gt = torch.as_tensor(ds.scale[parts], dtype=torch.float32)
+        t_gt = torch.as_tensor(ds.translation[parts], dtype=torch.float32)
+        n_parts += len(parts)
+        for name, (head, uses_y) in heads.items():
+            s, t = head(recon, y) if uses_y else head(recon)
+            te = (t - t_gt).norm(dim=1)
+            se = (s / s_gt - 1).abs()
+            bad = (te > MISPLACED_T) | (se > MISPLACED_S)
+            r = res[name]
+            r["shapes_misplaced"] += int(bad.any())
+            r["parts_misplaced"] += int(bad.sum())
+            r["t_err_mean"] += float(te.sum())
+            r["s_err_mean"] += float(se.sum())
+    for r in res.values():
+        r["t_err_mean"] /= max(n_parts, 1)
+        r["s_err_mean"] /= max(n_parts, 1)
+    return {"shapes": int(len(shapes)), "parts": n_parts, "heads": res}
+
+
+def load_aware_localizer(session):
+    if session.models.assembly_aware:
+        return session.models.localizer
+    if (session.bundle / "localizer.json").is_file():
+        return engine_weights.load_module(session.bundle, "localizer")
+    return None
+
+
+# ---- baselines --------------------------------------------------------------------------------
+
+def baseline_dir(category: str, root: Path = Path("runs")) -> Path:
+    return root / category / "baselines"
+
+
+def get_shape_ae(ds, category: str, train: bool, seconds: float) -> tuple[B.ShapeAE, dict] | None:
+    d = baseline_dir(category)
+    if train:
+        log(f"training the whole-shape AE baseline for {seconds:.0f} s")
+        model, info = B.train_shape_ae(ds, seconds, log=log)
+        B.save_baseline(d, "shape_ae", model, model.cfg, info)
+        return model, info
+    try:
+        return B.load_shape_ae(d)
+    except engine_weights.WeightsError as exc:
+        log(f"whole-shape baseline skipped: {exc}")
+        return None
+
+
+# ---- docs/RESULTS.md section ------------------------------------------------------------------
+
+PAPER_DIVERSITY = {"mdn": (27.19, 33.87, 22.01), "cgan": (7.546, 6.762, 4.823),
+                   "cimle": (40.20, 47.33, 27.83), "cddpm": (38.12, 40.90, 22.53)}
+PAPER_COUNTS = {  # (VD, SD, VQ, PQ), human-judged
+    "chair": {"cimle": (3.11, 2.91, 2.82, 3.09), "cddpm": (3.07, 1.92, 3.70, 3.84)},  # PML chairs
+    "airplane": {"cimle": (3.11, 2.28, 2.72, 3.22), "cddpm": (2.51, 1.76, 3.10, 3.51)},
+    "guitar": {"cimle": (3.42, 1.92, 2.77, 2.95), "cddpm": (2.21, 1.49, 3.18, 3.65)},
+}
+PAPER_SYNTH = {  # (COV %, MMD x 10^3, JSD x 10^2); chair: PML chairs (our data is procedural)
+    "chair": {"IM-NET": (52, 9.241, 5.299), "PQ-NET": (49, 7.865, 3.816),
+              "cimle": (55, 7.654, 2.869), "cddpm": (53, 8.032, 3.081)},
+    "airplane": {"IM-NET": (48, 4.909, 6.147), "PQ-NET": (45, 4.889, 6.851),
+                 "cimle": (52, 5.054, 6.098), "cddpm": (54, 4.713, 5.722)},
+    "guitar": {"IM-NET": (41, 2.213, 3.178), "PQ-NET": (42, 2.022, 3.224),
+               "cimle": (53, 1.756, 2.583), "cddpm": (49, 1.829, 2.703)},
+}
+TARGET_COV = 55.0
+TARGET_PQ = 3.5
+TARGET_SD_CIMLE = 2.0
+
+
+def _f(v, fmt: str = ".2f") -> str:
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
+
+
+def check_targets(r: dict) -> list[str]:
+    """One line per target: met / MISSED (or not measured), with the numbers."""
+    out = []
+    div, syn = r.get("diversity", {}), r.get("synthesis", {})
+    cg = div.get("cgan", {}).get("cd_e2")
+    for k in ("cimle", "cddpm"):
+        v = div.get(k, {}).get("cd_e2")
+        if v is None or cg is None:
+            out.append(f"- {k} pairwise CD > cGAN's: not measured")
+        else:
+            out.append(f"- {k} pairwise CD > cGAN's: {'met' if v > cg else 'MISSED'} "
+                       f"({v:.2f} vs {cg:.2f})")
+    psn_div = {k: v for k, v in div.items() if k in r.get("psns", []) and "pq" in v}
+    if psn_div:
+        best = max(psn_div, key=lambda k: psn_div[k]["pq"])
+        v = psn_div[best]["pq"]
+        out.append(f"- positioning quality >= {TARGET_PQ} of 4 for the best PSN: "
+                   f"{'met' if v >= TARGET_PQ else 'MISSED'} ({best}: {v:.2f})")
+    v = div.get("cimle", {}).get("sd")
+    out.append(f"- semantic diversity >= {TARGET_SD_CIMLE} of 4 for cIMLE: " + (
+        "not measured" if v is None else f"{'met' if v >= TARGET_SD_CIMLE else 'MISSED'} ({v:.2f})"))
+    psn_syn = {k: v for k, v in syn.items() if k in r.get("psns", []) and "cov_pct" in v}
+    if psn_syn:
+        best = max(psn_syn, key=lambda k: (psn_syn[k]["cov_pct"], -psn_syn[k]["jsd_e2"]))
+        b = psn_syn[best]
+        out.append(f"- COV >= {TARGET_COV:.0f} % for the best PSN: "
+                   f"{'met' if b['cov_pct'] >= TARGET_COV else 'MISSED'} "
+                   f"({best}: {b['cov_pct']:.0f} %)")
+        ae = syn.get("shape_ae", {}).get("jsd_e2")
+        out.append("- JSD below the whole-shape baseline's for the best PSN: " + (
+            "not measured (no whole-shape baseline)" if ae is None else
+            f"{'met' if b['jsd_e2'] < ae else 'MISSED'} ({best}: {b['jsd_e2']:.3f} vs {ae:.3f})"))
+    return out
+
+
+def render_section(category: str, r: dict) -> str:
+    cmd = r.get("command", "")
+    L = [f"## Evaluation: {category}", "",
+         f"Regenerate: `{cmd}` ({r['n']} items per section; weights `{r['weights']}`, data "
+         f"`{r['data']}`, dataset hash `{str(r.get('dataset_hash'))[:12]}`). "
+         f"Run time {r['timings_s']['total'] / 60:.1f} min on this machine (2 CPU cores).", ""]
+    div = r.get("diversity")
+    if div:
+        L += ["### Suggestion diversity (paper Table 1)", "",
+              f"{r['n']} test initial parts (first label present), 4 suggestions each, true "
+              "shape frame. ED: Euclidean distance of the 64^3 binary grids; CD (squared "
+              "distances) and EMD (exact matching on 512-point seeded subsamples, mean matched "
+              "distance) on occupied-voxel points rescaled into the unit sphere, x 10^2. "
+              "Paper numbers: its Table 1 (all datasets).", "",
+              "| method | ED | CD | EMD | paper ED | paper CD | paper EMD | empty / failed |",
+              "|---|---|---|---|---|---|---|---|"]
+        for k, v in div.items():
+            p = PAPER_DIVERSITY.get(k, (None,) * 3)
+            L.append(f"| {k} | {_f(v.get('ed'))} | {_f(v.get('cd_e2'))} | {_f(v.get('emd_e2'))} "
+                     f"| {_f(p[0])} | {_f(p[1])} | {_f(p[2])} | {v['empty_suggestions']} / "
+                     f"{v['failed_rounds']} |")
+        th = r.get("thresholds", {})
+        L += ["", "### Automatic stand-ins for the human counts (paper Table 2), out of 4", "",
+              "- VD: suggestions whose smallest CD (unit-sphere voxel points) to another "
+              f"suggestion of the round exceeds {th.get('vd_cd', float('nan')):.4g} (5th "
+              "percentile of the CD between two distinct real test parts of the same label).",
+              "- SD: distinct labels (engine classifier) among the 4.",
+              "- VQ: the decoded part (part frame, voxel points) lies within CD of some real "
+              "test part of its label no larger than the 95th percentile of the real parts' own "
+              "leave-one-out nearest-neighbour CD (" + ", ".join(
+                  f"{k} {v:.3g}" for k, v in th.get("vq_cd", {}).items()) + ").",
+              f"- PQ: the placed part touches the initial part (1 voxel at 64^3), overlaps it "
+              f"by <= {MAX_OVERLAP:.0%} of its volume and stays in [-0.5, 0.5]^3 (+1 voxel).",
+              "", "| method | VD | SD | VQ | PQ | paper VD / SD / VQ / PQ (human) |",
+              "|---|---|---|---|---|---|"]
+        for k, v in div.items():
+            p = PAPER_COUNTS.get(category, {}).get(k)
+            L.append(f"| {k} | {_f(v.get('vd'))} | {_f(v.get('sd'))} | {_f(v.get('vq'))} | "
+                     f"{_f(v.get('pq'))} | {' / '.join(map(str, p)) if p else '-'} |")
+    syn = r.get("synthesis")
+    if syn:
+        L += ["", "### Shape synthesis (paper Table 3)", "",
+              f"{r['n']} shapes per method vs {r['n']} test shapes, 2048 area-weighted surface "
+              "points, every shape normalised alike (bbox centred, longest side 1). CD on "
+              "squared distances; JSD on Achlioptas' 28^3 grid in the ball of radius 0.5, base "
+              "2 as in their code; 1-NNA on 512-point subsamples. Novelty: mean CD (x 10^3, "
+              "512 points) to the nearest training shape; copies: share closer than "
+              f"{r.get('copy_threshold_cd', float('nan')):.4g} (the 5th percentile of the test "
+              "shapes' own nearest-training CD, so about 5 % for held-out real shapes).", "",
+              "| method | COV % | MMD x10^3 | JSD x10^2 | 1-NNA % | novelty NN x10^3 | copies % "
+              "| paper COV / MMD / JSD |", "|---|---|---|---|---|---|---|---|"]
+        paper = PAPER_SYNTH.get(category, {})
+        for k, v in syn.items():
+            p = paper.get(k) or (paper.get("IM-NET") if k == "shape_ae" else None)
+            tag = " (IM-NET)" if k == "shape_ae" and p else ""
+            L.append(f"| {k} | {_f(v.get('cov_pct'), '.0f')} | {_f(v.get('mmd_e3'), '.3f')} | "
+                     f"{_f(v.get('jsd_e2'), '.3f')} | {_f(v.get('nna_pct'), '.0f')} | "
+                     f"{_f(v.get('novelty_mean_nn_e3'), '.3f')} | {_f(v.get('copy_pct'), '.0f')}"
+                     f" | {' / '.join(map(str, p)) + tag if p else '-'} |")
+        ae = syn.get("shape_ae", {}).get("training")
+        if ae:
+            L += ["", f"Whole-shape baseline: 32^3 voxel AE trained {ae['epochs']} epochs "
+                  f"({ae['seconds']:.0f} s, train IoU {ae['train_iou']:.2f}) with a Gaussian "
+                  "latent model (not IM-NET's latent GAN); retrieval: nearest training "
+                  "assembly context in the encoder's y, its part at its true placement."]
+    pl = r.get("placement")
+    if pl:
+        L += ["", "### Placement check on test reconstructions", "",
+              f"{pl['shapes']} test shapes ({pl['parts']} parts); each part placed from the AE "
+              f"reconstruction of its normalised grid; misplaced: translation error > "
+              f"{MISPLACED_T} (shape extent 1) or scale error > {MISPLACED_S:.0%}. Paper: 29 / "
+              "100 ShapeNet chairs, 27 / 100 airplanes, 0 PML chairs / guitars (visual).", "",
+              "| head | shapes misplaced | parts misplaced | mean t error | mean scale error |",
+              "|---|---|---|---|---|"]
+        for k, v in pl["heads"].items():
+            L.append(f"| {k} | {v['shapes_misplaced']} / {pl['shapes']} | "
+                     f"{v['parts_misplaced']} / {pl['parts']} | {v['t_err_mean']:.4f} | "
+                     f"{v['s_err_mean']:.1%} |")
+    L += ["", "### Targets", ""] + check_targets(r)
+    t = r["timings_s"]
+    L += ["", "Timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in t.items())]
+    return "\n".join(L) + "\n"
+
+
+def update_results(path: Path, category: str, r: dict) -> None:
+    """Replace only the text between this category's markers (appended if absent)."""
+    begin, end = f"<!-- eval:{category}:begin -->", f"<!-- eval:{category}:end -->"
+    text = path.read_text() if path.is_file() else "# Results\n"
+    block = f"{begin}\n{render_section(category, r)}{end}"
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + block + rest.split(end, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(text)
+
+
+# ---- the run ----------------------------------------------------------------------------------
+
+def run(args) -> dict:
+    t_start = time.perf_counter()
+    n = N_QUICK if args.quick else N_FULL
+    if args.n:
+        n = args.n
+    torch.manual_seed(0)
+    ds = load_dataset(args.data)
+    session = open_session(args.category, args.weights)
+    psns = [p for p in (args.psn or session.psn_kinds) if p in session.psn_kinds]
+    test_shapes = ds.test_shapes[:n]
+    timings: dict[str, float] = {}
+    result: dict = {"category": args.category, "n": int(n), "psns": psns,
+                    "weights": str(args.weights), "data": str(args.data),
+                    "dataset_hash": ds.meta.get("hash"), "bundle": session.manifest.get("name"),
+                    "command": command_line(args)}
+
+    def lap(name: str, t0: float) -> None:
+        timings[name] = time.perf_counter() - t0
+        log(f"{name}: {timings[name]:.1f} s")
+
+    sections = set(args.sections.split(","))
+    retr = None
+    if {"diversity", "synthesis"} & sections:
+        t0 = time.perf_counter()
+        retr = B.Retrieval(ds, session.models.autoencoder,
+                           max_per_shape=args.retrieval_pairs_per_shape)
+        lap("retrieval_index", t0)
+    if "diversity" in sections:
+        t0 = time.perf_counter()
+        bank = build_bank(ds)
+        result["thresholds"] = {"vd_cd": bank.vd_threshold, "vq_cd": bank.vq_threshold}
+        lap("part_bank", t0)
+        div = {}
+        for psn in psns:
+            t0 = time.perf_counter()
+            div[psn] = summarise_rounds(psn_rounds(session, ds, test_shapes, psn, bank),
+                                        N_SUGGESTIONS)
+            lap(f"diversity_{psn}", t0)
+        t0 = time.perf_counter()
+        div["retrieval"] = summarise_rounds(retrieval_rounds(retr, ds, test_shapes, bank),
+                                            N_SUGGESTIONS)
+        lap("diversity_retrieval", t0)
+        result["diversity"] = div
+    if "synthesis" in sections:
+        t0 = time.perf_counter()
+        ctx = synth_context(ds, test_shapes)
+        result["copy_threshold_cd"] = ctx.copy_threshold
+        lap("synthesis_context", t0)
+        syn = {}
+        for psn in psns:
+            t0 = time.perf_counter()
+            gen, failed = synth_psn(session, ds, test_shapes, psn)
+            syn[psn] = {**score_synthesis(gen, ctx), "failed": failed}
+            lap(f"synthesis_{psn}", t0)
+        t0 = time.perf_counter()
+        syn["retrieval"] = score_synthesis(synth_retrieval(retr, ds, test_shapes), ctx)
+        lap("synthesis_retrieval", t0)
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(1)
+        train_pick = rng.choice(ds.train_shapes, min(n, len(ds.train_shapes)), replace=False)
+        syn["training_set"] = score_synthesis(test_points(ds, train_pick), ctx)
+        lap("synthesis_training_set", t0)
+        t0 = time.perf_counter()
+        ae = get_shape_ae(ds, args.category, args.train_baselines, args.baseline_seconds)
+        if ae is not None:
+            meshes, empty = B.sample_shape_meshes(ae[0], n, seed=0)
+            gen = np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)])
+            syn["shape_ae"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
+                               "training": ae[1]}
+        lap("synthesis_shape_ae", t0)
+        result["synthesis"] = syn
+    if "placement" in sections:
+        t0 = time.perf_counter()
+        result["placement"] = placement_check(session, ds, test_shapes)
+        lap("placement", t0)
+    timings["total"] = time.perf_counter() - t_start
+    result["timings_s"] = timings
+    return result
+
+
+def command_line(args) -> str:
+    parts = ["python -m weights_tools evaluate", f"--category {args.category}",
+             f"--weights {args.weights}", f"--data {args.data}"]
+    if args.json:
+        parts.append(f"--json {args.json}")
+    if args.quick:
+        parts.append("--quick")
+    if args.n:
+        parts.append(f"--n {args.n}")
+    if args.report:
+        parts.append("--report")
+    return " ".join(parts)
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m weights_tools evaluate",
+                                description="The paper's evaluation for one category.")
+    p.add_argument("--category", required=True)
+    p.add_argument("--weights", required=True, help="bundle folder (diverse_parts/weights/chair)")
+    p.add_argument("--data", required=True, help="dataset folder (data/chair)")
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--report", action="store_true", help="update docs/RESULTS.md's section")
+    p.add_argument("--results", default="docs/RESULTS.md")
+    p.add_argument("--quick", action="store_true", help=f"{N_QUICK} items instead of {N_FULL}")
+    p.add_argument("--n", type=int, help="items per section (overrides --quick)")
+    p.add_argument("--psn", action="append", help="only these PSNs (repeatable)")
+    p.add_argument("--sections", default="diversity,synthesis,placement")
+    p.add_argument("--train-baselines", action="store_true",
+                   help="train the whole-shape baseline (else the cached one is used)")
+    p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS)
+    p.add_argument("--retrieval-pairs-per-shape", type=int, default=None)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str]) -> int:
+    args = parse(argv)
+    try:
+        result = run(args)
+    except (engine_weights.WeightsError, FileNotFoundError) as exc:
+        print(f"evaluate: {exc}", file=sys.stderr)
+        return 2
+    text = json.dumps(result, indent=1, default=float)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text + "\n")
+    else:
+        print(text)
+    if args.report:
+        update_results(Path(args.results), args.category, result)
+        log(f"updated {args.results} (section {args.category})")
+    return 0
