@@ -22,7 +22,9 @@ from diverse_parts.engine.voxelize import voxelize_triangles  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "diverse_parts" / "weights"
 HAVE_SHIPPED = (SHIPPED / "chair" / "manifest.json").is_file()
-needs_shipped = pytest.mark.skipif(not HAVE_SHIPPED,
+# Another folder of chair weights to run the session tests with (e.g. a training run's).
+TEST_WEIGHTS = os.environ.get("DIVERSE_PARTS_TEST_WEIGHTS", "")
+needs_shipped = pytest.mark.skipif(not (HAVE_SHIPPED or TEST_WEIGHTS),
                                    reason="shipped chair weights not trained yet")
 
 
@@ -65,7 +67,8 @@ def _untrained_bundle(directory: Path) -> Path:
 def weights_dir(tmp_path_factory):
     """Shipped weights when trained (no extra folder), else an untrained bundle."""
     old = os.environ.get(jobs.WEIGHTS_ENV)
-    path = "" if HAVE_SHIPPED else str(_untrained_bundle(tmp_path_factory.mktemp("w")))
+    path = TEST_WEIGHTS or ("" if HAVE_SHIPPED
+                            else str(_untrained_bundle(tmp_path_factory.mktemp("w"))))
     if path:
         os.environ[jobs.WEIGHTS_ENV] = path
     else:
