@@ -177,6 +177,28 @@ def test_empty_mesh_is_reported(addon):
     assert bpy.data.collections.get(dp_scene.ASSEMBLY) is None  # nothing was touched
 
 
+def test_flat_mesh_is_reported(addon):
+    mesh = bpy.data.meshes.new("Sheet")
+    mesh.from_pydata([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], [], [(0, 1, 2, 3)])
+    obj = bpy.data.objects.new("Sheet", mesh)
+    addon.collection.objects.link(obj)
+    _select(obj)
+    with pytest.raises(RuntimeError, match="encloses no volume|no extent"):
+        bpy.ops.diverse_parts.suggest()
+    assert not _suggestions()
+
+
+def test_missing_category_is_reported(addon):
+    from diverse_parts.engine.session import available_categories
+
+    if "guitar" in available_categories(os.environ.get(jobs.WEIGHTS_ENV)):
+        pytest.skip("guitar weights exist")
+    addon.diverse_parts.category = "guitar"
+    _select(_box("Body"))
+    with pytest.raises(RuntimeError, match="no weights for category 'guitar'"):
+        bpy.ops.diverse_parts.suggest()
+
+
 def test_world_space_evaluated_geometry(addon):
     obj = _box("Seat", size=(1.0, 1.0, 1.0), location=(5.0, 0.0, 0.0), scale=2.0)
     obj.modifiers.new("sub", "SUBSURF").levels = 1
