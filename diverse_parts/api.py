@@ -277,6 +277,23 @@ def assign_part_mesh(obj: bpy.types.Object, mesh: bpy.types.Mesh) -> None:
         mesh.name = name
 
 
+def reroll_part(target: Target, part: str, n: int = 1, seed: int = 0, model: str = "cimle",
+                category: str | None = None, resolution: int = 64) -> list[bpy.types.Mesh]:
+    """Reroll one part of an assembly (``Session.replace``), conditioned on the others.
+
+    ``target``: the assembly, a collection (its mesh objects) or a list of objects; ``part``:
+    an object name, or a label (``dp_label``, else the name without ``.001``) held by exactly
+    one part. Returns up to ``n`` new meshes (diverse, none a copy of the current part); the
+    first is assigned to the part object, the others are unused mesh data the caller may assign
+    (``obj.data = meshes[i]``; unused ones are not saved). Nothing but that object's ``data``
+    changes. The category comes from the collection's ``dp_category``, else the labels.
+    """
+    obj, sugs = part_variants(target, part, n, seed, model, category, resolution)
+    meshes = [variant_mesh(obj, s) for s in sugs]
+    assign_part_mesh(obj, meshes[0])
+    return meshes
+
+
 # ---- interactive-style suggestions (the add-on's operators) --------------------------------
 
 def _ensure_registered() -> None:

@@ -155,6 +155,10 @@ def _build(bpy, scene, made: list, shapes, view, cols, tile, title, names, color
     scene.render.film_transparent = False
     scene.render.use_file_extension = False   # the temporary name already ends in .png
     scene.render.image_settings.file_format = "PNG"
+    # No date / render-time metadata in the PNG: the same shapes give the same bytes.
+    for prop in scene.render.bl_rna.properties:
+        if prop.identifier.startswith("use_stamp") and prop.type == "BOOLEAN":
+            setattr(scene.render, prop.identifier, False)
 
 
 def _text(bpy, scene, made: list, body: str, loc, right, up, size: float, color) -> None:

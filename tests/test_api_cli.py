@@ -1,0 +1,162 @@
+"""The headless API and the generate / reroll commands on the shipped chair weights:
+determinism, shards == one run, resume, the .blend / .glb outputs, rerolls that touch only the
+named part, and clear failures for bad input (skipped only while the weights are missing)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from diverse_parts import api, cli  # noqa: E402
+from diverse_parts.__main__ import main as dp_main  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+HAVE_SHIPPED = (ROOT / "diverse_parts" / "weights" / "chair" / "manifest.json").is_file()
+pytestmark = pytest.mark.skipif(not HAVE_SHIPPED, reason="shipped chair weights not trained "
+                                "yet (diverse_parts/weights/chair/manifest.json is missing)")
+
+SMALL = ["--category", "chair", "--count", "2", "--iterations", "1", "--seed", "3"]
+PER_SHAPE = (".obj", ".mtl", ".glb", ".png", ".npz", ".json")
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """One unsharded run, and the same shapes again as two shards in another folder."""
+    base = tmp_path_factory.mktemp("gen")
+    one, sharded = base / "one", base / "sharded"
+    assert dp_main(["generate", *SMALL, "--out", str(one)]) == 0
+    for i in range(2):
+        assert dp_main(["generate", *SMALL, "--shard", f"{i}/2", "--out", str(sharded)]) == 0
+    return one, sharded
+
+
+def _blend_parts(path: Path) -> dict:
+    """{(collection, object): (label, name of mesh, vertex bytes, face bytes, matrix)}."""
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    out = {}
+    for coll in bpy.data.collections:
+        for o in coll.objects:
+            co = np.empty(len(o.data.vertices) * 3, np.float32)
+            o.data.vertices.foreach_get("co", co)
+            fv = np.empty(len(o.data.loops), np.int32)
+            o.data.loops.foreach_get("vertex_index", fv)
+            out[(coll.name, o.name)] = (o.get("dp_label"), o.data.name, co.tobytes(),
+                                        fv.tobytes(), tuple(map(tuple, o.matrix_world)),
+                                        dict(o.items()).keys(),
+                                        tuple(m.name for m in o.data.materials))
+    return out
+
+
+def test_seeded_runs_are_identical_and_shards_equal_one_run(runs):
+    one, sharded = runs
+    names = sorted(p.stem for p in one.glob("chair_*.json"))
+    assert names == ["chair_0000", "chair_0001"]
+    for name in names:
+        for ext in PER_SHAPE:  # made twice, in different processes' orders: same bytes
+            assert (one / f"{name}{ext}").read_bytes() == (sharded / f"{name}{ext}").read_bytes()
+    whole = _blend_parts(one / "shapes.blend")
+    parts = {**_blend_parts(sharded / "shapes-0-of-2.blend"),
+             **_blend_parts(sharded / "shapes-1-of-2.blend")}
+    assert whole == parts
+    assert (one / "contact.png").stat().st_size > 0
+    assert not list(one.glob(".*")), "temporary files left behind"
+
+
+def test_a_rerun_resumes_and_changes_nothing(runs):
+    one, _ = runs
+    before = {p.name: p.read_bytes() for p in one.glob("chair_*")}
+    assert dp_main(["generate", *SMALL, "--out", str(one)]) == 0
+    assert {p.name: p.read_bytes() for p in one.glob("chair_*")} == before
+
+
+def test_blend_reopens_with_collections_parts_and_labels(runs):
+    one, _ = runs
+    parts = _blend_parts(one / "shapes.blend")
+    colls = sorted({c for c, _ in parts})
+    assert colls == ["chair_0000", "chair_0001"]
+    for (coll, name), (label, *_rest) in parts.items():
+        assert label in ("seat", "back", "legs", "arms")
+        assert name.startswith(f"{coll}_{label}")
+    for coll in colls:  # initial part + 1 iteration
+        assert sum(c == coll for c, _ in parts) == 2
+        rec = json.loads((one / f"{coll}.json").read_text())
+        assert sorted(rec["labels"]) == sorted(v[0] for (c, _), v in parts.items() if c == coll)
+
+
+def test_glb_reimports(runs):
+    one, _ = runs
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(one / "chair_0000.glb"))
+    meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
+    rec = json.loads((one / "chair_0000.json").read_text())
+    assert len(meshes) == len(rec["labels"])
+    assert all(len(o.data.polygons) > 0 for o in meshes)
+
+
+def test_reroll_changes_only_the_named_part(runs, tmp_path):
+    one, _ = runs
+    src = one / "shapes.blend"
+    before = _blend_parts(src)
+    assert dp_main(["reroll", "--blend", str(src), "--part", "seat", "--n", "1",
+                    "--out", str(tmp_path)]) == 0
+    after = _blend_parts(tmp_path / "shapes_seat_1.blend")
+    assert after.keys() == before.keys()
+    for key, old in before.items():
+        new = after[key]
+        if old[0] == "seat":
+            assert new[2] != old[2], f"{key} was not rerolled"
+            assert (new[0], new[1], new[4], new[5], new[6]) == (old[0], old[1], old[4], old[5],
+                                                                old[6])
+        else:
+            assert new == old, f"{key} changed"
+
+
+def test_api_reroll_part_in_memory(runs):
+    one, _ = runs
+    bpy.ops.wm.open_mainfile(filepath=str(one / "shapes.blend"))
+    coll = bpy.data.collections["chair_0001"]
+    others = {o.name: o.data for o in coll.objects if api.part_label(o) != "seat"}
+    seat = api.find_part(list(coll.objects), "seat")
+    old = seat.data.vertices[0].co.copy()
+    meshes = api.reroll_part(coll, "seat", n=1, seed=5)
+    assert seat.data == meshes[0] and seat.data.vertices[0].co != old
+    assert {o.name: o.data for o in coll.objects if o != seat} == others
+
+
+def _fails(argv, capsys) -> str:
+    assert dp_main(argv) != 0
+    return capsys.readouterr().err
+
+
+def test_bad_inputs_fail_clearly_and_leave_nothing(runs, tmp_path, capsys):
+    one, _ = runs
+    out = tmp_path / "out"
+    assert "unknown category 'sofa'" in _fails(
+        ["generate", "--category", "sofa", "--out", str(out)], capsys)
+    assert "unknown suggestion model 'nope'" in _fails(
+        ["generate", "--category", "chair", "--model", "nope", "--out", str(out)], capsys)
+    assert not out.exists()
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert "cannot write to the output folder" in _fails(
+        [*["generate"], *SMALL, "--out", str(blocker / "sub")], capsys)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    empty = tmp_path / "empty.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(empty))
+    assert "holds no assembly" in _fails(
+        ["reroll", "--blend", str(empty), "--part", "back", "--out", str(out)], capsys)
+    assert "names no part" in _fails(
+        ["reroll", "--blend", str(one / "shapes.blend"), "--part", "wheel", "--out", str(out)],
+        capsys)
+    assert "no such .blend" in _fails(
+        ["reroll", "--blend", str(tmp_path / "missing.blend"), "--part", "back",
+         "--out", str(out)], capsys)
+    assert not out.exists()
+    with pytest.raises(api.CategoryError):
+        api.generate_shapes("sofa")
+    with pytest.raises(api.AssemblyError, match="unknown suggestion model"):
+        api.generate_shapes("chair", model="nope")
