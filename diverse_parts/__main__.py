@@ -49,16 +49,7 @@ def _bench(argv: list[str]) -> int:
 
 
 def _demo(argv: list[str]) -> int:
-    from pathlib import Path
-
-    weights = Path(__file__).resolve().parent / "weights"
-    missing = [c for c in ("chair", "airplane", "guitar")
-               if not (weights / c / "manifest.json").is_file()]
-    if missing:
-        print("demo: no shipped weights for " + ", ".join(missing) + f" under {weights}; "
-              "train and export them first (python -m weights_tools train ... / export ...)",
-              file=sys.stderr)
-        return 1
+    # Categories without shipped weights are named and skipped by the demo itself.
     from .demo import main as demo_main
 
     return demo_main(argv)
