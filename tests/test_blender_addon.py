@@ -481,3 +481,60 @@ def test_artist_scale_is_kept(addon):
     assert bpy.ops.diverse_parts.suggest() == {"FINISHED"}
     size100 = np.mean([np.ptp(np.array(_bbox(o)), 0).max() for o in _suggestions()])
     assert 50 < size100 / size1 < 200
+
+
+# ---- docs/blender_session.png: `PYTHONPATH=. python tests/test_blender_addon.py [out.png]` ----
+
+def render_session(out: str, n: int = 4) -> None:
+    """A 3-step session (seat; suggest + adopt twice; suggest n) rendered with Workbench."""
+    from mathutils import Vector
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    diverse_parts.register()
+    scene = bpy.context.scene
+    settings = scene.diverse_parts
+    settings.count = n
+    seat = _box("Seat", size=(0.5, 0.5, 0.08), location=(0, 0, 0.45))
+    _select(seat)
+    for step in range(2):
+        settings.seed = step
+        assert bpy.ops.diverse_parts.suggest() == {"FINISHED"}
+        bpy.context.view_layer.objects.active = _suggestions()[0]
+        assert bpy.ops.diverse_parts.adopt() == {"FINISHED"}
+    settings.seed = 7
+    assert bpy.ops.diverse_parts.suggest() == {"FINISHED"}
+    print("assembly", [o.name for o in dp_scene.assembly_objects(scene)],
+          "suggestions", [o.name for o in _suggestions()])
+    # Frame everything: the assembly, the suggestions and the instanced copies.
+    asm = [o.matrix_world @ Vector(c) for o in dp_scene.assembly_objects(scene)
+           for c in o.bound_box]
+    pts = list(asm) + [o.matrix_world @ Vector(c) for o in _suggestions() for c in o.bound_box]
+    for o in bpy.data.collections[dp_scene.SUGGESTIONS].objects:
+        if dp_scene.is_instance(o):
+            pts += [p + o.location for p in asm]
+    p = np.array([tuple(v) for v in pts])
+    lo, hi = p.min(0), p.max(0)
+    size = float((hi - lo).max())
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    scene.collection.objects.link(cam)
+    cam.data.type = "ORTHO"
+    view = Vector((0.25, -1.0, 0.45)).normalized()
+    cam.location = Vector(((lo + hi) / 2).tolist()) + view * 20 * size
+    cam.rotation_euler = (-view).to_track_quat("-Z", "Y").to_euler()
+    cam.data.ortho_scale = float(hi[0] - lo[0]) * 1.15
+    cam.data.clip_end = 100 * size
+    scene.camera = cam
+    r = scene.render
+    r.engine = "BLENDER_WORKBENCH"
+    r.resolution_x, r.resolution_y = 1600, 700
+    shading = scene.display.shading
+    shading.light, shading.color_type = "STUDIO", "MATERIAL"
+    shading.show_shadows, shading.show_object_outline = True, True
+    r.filepath = out
+    bpy.ops.render.render(write_still=True)
+
+
+if __name__ == "__main__":
+    import sys
+
+    render_session(sys.argv[1] if len(sys.argv) > 1 else str(ROOT / "docs" / "blender_session.png"))
