@@ -387,7 +387,6 @@ def test_scripted_session(addon, tmp_path):
     settings = scene.diverse_parts
     settings.count = 4
     seat = _box("Seat")
-    legs_like = None
     _select(seat)
     assert bpy.ops.diverse_parts.suggest() == {"FINISHED"}
     sugg = _suggestions()

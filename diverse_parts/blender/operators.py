@@ -286,8 +286,8 @@ class DP_OT_suggest(_EngineOperator, bpy.types.Operator):
         sel = _selected_parts(context)
         objs = [o for o in sel if o.type == "MESH"]
         if not objs:
-            raise AssemblyError(f"no mesh selected: {', '.join(o.name for o in sel)} "
-                                f"{'is not a mesh object' if len(sel) == 1 else 'are not mesh objects'}; "
+            what = "is not a mesh object" if len(sel) == 1 else "are not mesh objects"
+            raise AssemblyError(f"no mesh selected: {', '.join(o.name for o in sel)} {what}; "
                                 "select the mesh parts of the assembly")
         skipped = [o.name for o in sel if o.type != "MESH"]
         if skipped:

@@ -54,6 +54,9 @@ class DP_PT_main(bpy.types.Panel):
                          text=f"{int(job.fraction * 100)}%")
             box.operator("diverse_parts.cancel", icon="CANCEL")
 
+        parts = dp_scene.assembly_objects(context.scene)
+        layout.label(text=f"Assembly: {len(parts)} part{'s' if len(parts) != 1 else ''}",
+                     icon="OUTLINER_COLLECTION")
         col = layout.column(align=True)
         col.operator("diverse_parts.new_initial", icon="ADD")
         col.operator("diverse_parts.suggest", icon="LIGHT")
@@ -61,7 +64,9 @@ class DP_PT_main(bpy.types.Panel):
 
         coll = bpy.data.collections.get(dp_scene.SUGGESTIONS)
         if coll is not None and any(dp_scene.is_suggestion(o) for o in coll.objects):
-            layout.label(text="Suggestions")
+            state = dp_scene.read_round(context.scene) or {}
+            layout.label(text=f"Suggestions ({state.get('model', '?')}, seed "
+                              f"{state.get('seed', '?')})")
             layout.template_list("DP_UL_suggestions", "", coll, "objects", settings,
                                  "suggestion_index", rows=4)
             row = layout.row(align=True)
