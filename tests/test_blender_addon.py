@@ -289,6 +289,26 @@ def test_renamed_and_moved_parts_stay_in_the_assembly(addon):
     assert len(set(uids)) == 2 and uids[0] == uid
 
 
+def test_frame_is_kept_while_the_assembly_grows(addon):
+    from diverse_parts.blender.operators import _frame_for
+    from diverse_parts.engine.assembly import Frame
+
+    seat = _box("Seat")
+    _shown_round(addon, seat, n=1)
+    dp_scene.write_frame(addon, Frame((1.0, 2.0, 3.0), 0.5))
+    back = _box("Back")
+    assert _frame_for(addon, [seat, back]) == Frame((1.0, 2.0, 3.0), 0.5)  # shares the seat
+    assert _frame_for(addon, [back]) is None                               # a new assembly
+
+
+def test_weights_folder_resolution(monkeypatch, tmp_path):
+    monkeypatch.setenv(jobs.WEIGHTS_ENV, str(tmp_path))
+    assert jobs.resolve_weights_dir("/elsewhere", "diverse_parts") == str(tmp_path)
+    monkeypatch.delenv(jobs.WEIGHTS_ENV)
+    assert jobs.resolve_weights_dir(" /elsewhere ", "diverse_parts") == "/elsewhere"
+    assert jobs.resolve_weights_dir("", "diverse_parts") == ""  # not an extension: shipped only
+
+
 # ---- the job runner: cancel during a real engine call -------------------------------------
 
 def test_cancel_stops_a_real_engine_call_and_changes_nothing(addon, weights_dir):
