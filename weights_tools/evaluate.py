@@ -62,6 +62,7 @@ BOX_TOLERANCE = 1.0 / GRID  # positioning: one shape voxel outside [-0.5, 0.5]^3
 MISPLACED_T = 0.05          # placement check: translation error > 5 % of the shape extent (1)
 MISPLACED_S = 0.15          # placement check: scale error > 15 %
 BASELINE_SECONDS = 180.0
+KD_WORKERS = 2              # threads per KD-tree query for the 2048-point COV/MMD matrix
 
 
 def log(msg: str) -> None:
@@ -368,7 +369,8 @@ def synth_context(ds, test_shapes: np.ndarray, seed: int = 0) -> SynthContext:
 def score_synthesis(gen: np.ndarray, ctx: SynthContext, seed: int = 0) -> dict:
     if len(gen) < 2:
         return {"shapes": int(len(gen))}
-    m, mats = M.set_metrics(gen, ctx.test, d_rr_nna=ctx.nna_ref, seed=seed)
+    m, mats = M.set_metrics(gen, ctx.test, d_rr_nna=ctx.nna_ref, seed=seed,
+                            workers=KD_WORKERS)
     ctx.nna_ref = mats["nna_ref_ref"]
     gen_s = M.subsample_sets(gen, NOVELTY_POINTS, seed)
     nov = M.novelty(novelty_matrix(gen_s, ctx.train, density(gen), ctx.train_desc),

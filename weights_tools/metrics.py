@@ -57,12 +57,12 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(d.min(1).values.mean() + d.min(0).values.mean())
 
 
-def chamfer_matrix(A, B, same: bool = False) -> np.ndarray:
+def chamfer_matrix(A, B, same: bool = False, workers: int = 1) -> np.ndarray:
     """CD between every set of ``A [n, N, 3]`` and every set of ``B [m, M, 3]`` -> ``[n, m]``.
 
     Exact nearest neighbours by KD-trees built once per set: one 2048 x 2048 pair costs a few
     ms on one core, against ~40 ms for a dense torch distance matrix (memory-bound at K = 3).
-    ``same=True`` (B is A) computes only the upper triangle."""
+    ``same=True`` (B is A) computes only the upper triangle; ``workers`` threads per query."""
     A = [np.asarray(a, np.float64).reshape(-1, 3) for a in A]
     B = A if same else [np.asarray(b, np.float64).reshape(-1, 3) for b in B]
     ta = [cKDTree(a) for a in A]
@@ -70,8 +70,8 @@ def chamfer_matrix(A, B, same: bool = False) -> np.ndarray:
     out = np.zeros((len(A), len(B)))
     for i, a in enumerate(A):
         for j in range(i + 1 if same else 0, len(B)):
-            d_ab, _ = tb[j].query(a)
-            d_ba, _ = ta[i].query(B[j])
+            d_ab, _ = tb[j].query(a, workers=workers)
+            d_ba, _ = ta[i].query(B[j], workers=workers)
             out[i, j] = np.mean(d_ab ** 2) + np.mean(d_ba ** 2)
     if same:
         out = out + out.T
@@ -219,13 +219,14 @@ class SetMetrics:
 
 
 def set_metrics(gen, ref, d_rr_nna: np.ndarray | None = None, nna_points: int = 512,
-                jsd_base: float = 2.0, seed: int = 0) -> tuple[SetMetrics, dict]:
+                jsd_base: float = 2.0, seed: int = 0, workers: int = 1
+                ) -> tuple[SetMetrics, dict]:
     """COV, MMD, JSD, 1-NNA of generated point sets ``gen [n, N, 3]`` against ``ref [m, N, 3]``.
 
     COV, MMD and JSD use all points (the paper's 2048); 1-NNA, which needs the two extra
     within-set matrices, uses ``nna_points`` per set (seeded subsample; ``d_rr_nna`` may be
     passed in to reuse the reference's matrix across methods). Returns the matrices too."""
-    d_gr = chamfer_matrix(gen, ref)
+    d_gr = chamfer_matrix(gen, ref, workers=workers)
     g_s, r_s = subsample_sets(gen, nna_points, seed), subsample_sets(ref, nna_points, seed)
     d_rr = chamfer_matrix(r_s, r_s, same=True) if d_rr_nna is None else d_rr_nna
     d_gg = chamfer_matrix(g_s, g_s, same=True)
