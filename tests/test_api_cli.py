@@ -4,6 +4,7 @@ named part, and clear failures for bad input (skipped only while the weights are
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -13,18 +14,36 @@ bpy = pytest.importorskip("bpy")
 
 from diverse_parts import api, cli  # noqa: E402
 from diverse_parts.__main__ import main as dp_main  # noqa: E402
+from diverse_parts.blender import jobs  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 HAVE_SHIPPED = (ROOT / "diverse_parts" / "weights" / "chair" / "manifest.json").is_file()
-pytestmark = pytest.mark.skipif(not HAVE_SHIPPED, reason="shipped chair weights not trained "
-                                "yet (diverse_parts/weights/chair/manifest.json is missing)")
+# Another folder of chair weights to run these tests with (e.g. a training run's export).
+TEST_WEIGHTS = os.environ.get("DIVERSE_PARTS_TEST_WEIGHTS", "")
+pytestmark = pytest.mark.skipif(not (HAVE_SHIPPED or TEST_WEIGHTS),
+                                reason="shipped chair weights not trained yet "
+                                "(diverse_parts/weights/chair/manifest.json is missing)")
 
 SMALL = ["--category", "chair", "--count", "2", "--iterations", "1", "--seed", "3"]
 PER_SHAPE = (".obj", ".mtl", ".glb", ".png", ".npz", ".json")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def weights():
+    """The shipped weights (no extra folder), or $DIVERSE_PARTS_TEST_WEIGHTS."""
+    old = os.environ.pop(jobs.WEIGHTS_ENV, None)
+    if TEST_WEIGHTS:
+        os.environ[jobs.WEIGHTS_ENV] = TEST_WEIGHTS
+    jobs.clear_sessions()
+    yield
+    jobs.clear_sessions()
+    os.environ.pop(jobs.WEIGHTS_ENV, None)
+    if old is not None:
+        os.environ[jobs.WEIGHTS_ENV] = old
+
+
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(weights, tmp_path_factory):
     """One unsharded run, and the same shapes again as two shards in another folder."""
     base = tmp_path_factory.mktemp("gen")
     one, sharded = base / "one", base / "sharded"
@@ -125,6 +144,22 @@ def test_api_reroll_part_in_memory(runs):
     meshes = api.reroll_part(coll, "seat", n=1, seed=5)
     assert seat.data == meshes[0] and seat.data.vertices[0].co != old
     assert {o.name: o.data for o in coll.objects if o != seat} == others
+
+
+def test_api_suggest_and_adopt(runs):
+    one, _ = runs
+    bpy.ops.wm.open_mainfile(filepath=str(one / "shapes.blend"))
+    seat = api.find_part(list(bpy.data.collections["chair_0000"].objects), "seat")
+    with pytest.raises(api.AssemblyError, match="unknown suggestion model"):
+        api.suggest([seat], n=2, model="nope")
+    sugs = api.suggest([seat], n=2, seed=0, category="chair")
+    assert 1 <= len(sugs) <= 2 and all(s.name in bpy.data.collections["DP Suggestions"].objects
+                                       for s in sugs)
+    adopted = api.adopt(sugs[0])
+    assert adopted.name in bpy.data.collections["DP Assembly"].objects
+    assert adopted["dp_label"] == adopted.name.split(".")[0]
+    with pytest.raises(api.DiversePartsError, match="not a Diverse Parts suggestion"):
+        api.adopt(seat)
 
 
 def _fails(argv, capsys) -> str:
