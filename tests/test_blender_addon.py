@@ -199,6 +199,13 @@ def test_missing_category_is_reported(addon):
         bpy.ops.diverse_parts.suggest()
 
 
+def test_replacing_the_only_part_is_reported(addon):
+    seat = _box("Seat")
+    _select(seat)
+    with pytest.raises(RuntimeError, match="replacing 'Seat' needs other parts"):
+        bpy.ops.diverse_parts.replace_part()
+
+
 def test_world_space_evaluated_geometry(addon):
     obj = _box("Seat", size=(1.0, 1.0, 1.0), location=(5.0, 0.0, 0.0), scale=2.0)
     obj.modifiers.new("sub", "SUBSURF").levels = 1

@@ -473,14 +473,20 @@ class _ReplaceWork:
     @staticmethod
     def make(op, context, rest_uids: list[str], replaced_uid: str, seed: int):
         scene = context.scene
-        settings = scene.diverse_parts
         rest = dp_scene.objects_by_uid(scene, rest_uids)
         target = dp_scene.objects_by_uid(scene, [replaced_uid])
         if not rest or not target:
             raise AssemblyError("the parts of this replacement are gone")
-        objs = target + rest
+        return _ReplaceWork.work(op, context, target[0], rest, seed)
+
+    @staticmethod
+    def work(op, context, target: bpy.types.Object, rest: list[bpy.types.Object], seed: int):
+        """Main thread: read the parts; returns the worker (part 0 is the one replaced)."""
+        scene = context.scene
+        settings = scene.diverse_parts
+        objs = [target] + rest
         parts = _parts_for(context, objs)
-        frame = dp_scene.read_frame(scene) if _frame_for(scene, objs) else None
+        frame = _frame_for(scene, objs)
         n, model, res = settings.count, settings.model, int(settings.resolution)
         get = _session_getter(context)
         op._names = [o.name for o in objs]
@@ -528,30 +534,17 @@ class DP_OT_replace_part(_EngineOperator, bpy.types.Operator):
     def prepare(self, context):
         scene = context.scene
         target = context.active_object
+        # The others: the other selected meshes, else the rest of the target's assembly.
         sel = [o for o in _selected_parts(context) if o.type == "MESH" and o != target]
-        members = [o for o in dp_scene.assembly_objects(scene) if o != target]
-        in_assembly = any(o == target for o in dp_scene.assembly_objects(scene))
-        rest = sel or (members if in_assembly else [])
-        self._names = [target.name] + [o.name for o in rest]
+        members = dp_scene.assembly_objects(scene)
+        rest = sel or ([o for o in members if o != target] if target in members else [])
+        if not rest:
+            raise AssemblyError(f"replacing {target.name!r} needs other parts to condition "
+                                "on: select them too, or add the part to the assembly")
         seed = _next_seed(scene.diverse_parts, bump=False)
-        objs = [target] + rest
-        parts = _parts_for(context, objs)
-        frame = _frame_for(scene, objs)
-        settings = scene.diverse_parts
-        n, model, res = settings.count, settings.model, int(settings.resolution)
-        get = _session_getter(context)
-        self._seed = seed
-
-        def work(job):
-            job.progress(0.0, "loading weights")
-            session = get()
-            job.progress(0.05, "conditioning on the other parts")
-            return session.replace(Assembly(parts, frame), 0, n, model, seed, res)
-        return work
+        return _ReplaceWork.work(self, context, target, rest, seed)
 
     def apply(self, context, rnd: Round):
-        scene = context.scene
-        objs = _lookup(self._names)
         _ReplaceWork.apply(self, context, rnd)
 
 
