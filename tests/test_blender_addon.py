@@ -282,6 +282,18 @@ def test_show_pick_adopt_undo_clear(addon):
     assert not len(bpy.data.collections[dp_scene.SUGGESTIONS].objects)
 
 
+def test_adopting_a_starting_part_begins_a_new_assembly(addon):
+    old = _box("Old seat")
+    _shown_round(addon, old, n=2)
+    state = dp_scene.read_round(addon)
+    state["kind"] = "initial"
+    dp_scene.write_round(addon, state)
+    bpy.context.view_layer.objects.active = _suggestions()[0]
+    assert bpy.ops.diverse_parts.adopt() == {"FINISHED"}
+    assert [o.name for o in dp_scene.assembly_objects(addon)] == ["back"]
+    assert "Old seat" in addon.collection.objects  # still in the scene, not the assembly
+
+
 def test_renamed_and_moved_parts_stay_in_the_assembly(addon):
     seat = _box("Seat")
     _shown_round(addon, seat, n=1)

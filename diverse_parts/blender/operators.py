@@ -577,6 +577,9 @@ class DP_OT_adopt(bpy.types.Operator):
         for o in list(coll_s.objects):
             if dp_scene.is_instance(o):
                 dp_scene.remove_object(o)
+        if state.get("kind") == "initial":
+            # A starting part begins a new assembly (the old parts stay in the scene).
+            dp_scene.set_assembly(scene, [])
         assembly = dp_scene.get_collection(scene, dp_scene.ASSEMBLY)
         if state.get("kind") == "replace":
             for old in dp_scene.objects_by_uid(scene, [state.get("replaced_uid")]):
