@@ -104,28 +104,38 @@ def part_triangles(parts: list[PartMesh]) -> np.ndarray:
     return np.concatenate(chunks)
 
 
-def normalised_part_grid(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def normalised_part_grid(tris: np.ndarray, name: str = "a part"
+                         ) -> tuple[np.ndarray, np.ndarray, float]:
     """A part's own grid (bbox centred, longest side 1) and its world centre and size."""
     lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
     size = float((hi - lo).max())
     if size <= 0:
-        raise AssemblyError("a part has no extent")
+        raise AssemblyError(f"{name} has no extent")
     centre = (lo + hi) / 2
     try:
         grid = voxelize_triangles((tris - centre) / size, GRID, *SHAPE_BOX)
     except NoVolumeError as exc:
-        raise AssemblyError("a part encloses no volume (is it flat or open everywhere?)"
+        raise AssemblyError(f"{name} encloses no volume (is it flat, or open everywhere?)"
                             ) from exc
     return grid, centre, size
 
 
 @torch.no_grad()
-def estimate_frame(models: Models, assembly: Assembly) -> Frame:
-    """Place the largest part where the geometry-only localiser says such a part sits."""
+def estimate_frame(models: Models, assembly: Assembly,
+                   normalised: dict[int, tuple] | None = None) -> Frame:
+    """Place the largest part where the geometry-only localiser says such a part sits.
+
+    ``normalised`` caches ``normalised_part_grid`` results by part index (filled here), so
+    conditioning voxelizes each part's own grid at most once.
+    """
+    normalised = {} if normalised is None else normalised
     sizes = [float(np.ptp(p.verts, axis=0).max()) if len(p.verts) else 0.0
              for p in assembly.parts]
-    anchor = assembly.parts[int(np.argmax(sizes))]
-    grid, centre, size = normalised_part_grid(part_triangles([anchor]))
+    k = int(np.argmax(sizes))
+    anchor = assembly.parts[k]
+    if k not in normalised:
+        normalised[k] = normalised_part_grid(part_triangles([anchor]), anchor.name or "a part")
+    grid, centre, size = normalised[k]
     vol = prepare_volume(grid)
     recon = torch.sigmoid(models.autoencoder.decode(models.autoencoder.encode(vol)))
     s, t = models.localizer_geometry(recon)
@@ -142,8 +152,9 @@ def estimate_frame(models: Models, assembly: Assembly) -> Frame:
 
 # ---- 2-3. voxelize and encode ----------------------------------------------------------------
 
-def assembly_grid(assembly: Assembly, frame: Frame) -> np.ndarray:
-    tris = part_triangles(assembly.parts)
+def assembly_grid(assembly: Assembly, frame: Frame, tris: np.ndarray | None = None
+                  ) -> np.ndarray:
+    tris = part_triangles(assembly.parts) if tris is None else tris
     tris = frame.to_model(tris.reshape(-1, 3)).reshape(tris.shape)
     try:
         return voxelize_triangles(tris, GRID, *SHAPE_BOX)
@@ -218,8 +229,10 @@ class Condition:
 MAX_SIZE_RATIO = 100.0  # a part this much larger than another is almost surely a mistake
 
 
-def check_parts(assembly: Assembly) -> None:
-    """Clear errors for assemblies no model can use, before any work is done."""
+def check_parts(assembly: Assembly) -> list[np.ndarray]:
+    """Clear errors for assemblies no model can use, before any work is done.
+
+    Returns each part's validated world triangles."""
     if not assembly.parts:
         raise AssemblyError("the assembly is empty: select at least one mesh part")
     tris = [part_triangles([p]) for p in assembly.parts]  # NaN, empty, degenerate -> errors
@@ -232,32 +245,37 @@ def check_parts(assembly: Assembly) -> None:
         other = assembly.parts[small].name or f"part {small}"
         raise AssemblyError(f"{name} is {sizes.max() / sizes.min():.0f} times larger than "
                             f"{other}; parts of one shape should be of comparable size")
+    return tris
 
 
 def condition_on(models: Models, assembly: Assembly) -> Condition:
-    check_parts(assembly)
+    tris = check_parts(assembly)
+    normalised: dict[int, tuple] = {}
     t0 = time.perf_counter()
-    frame = assembly.frame or estimate_frame(models, assembly)                       # 1
+    frame = assembly.frame or estimate_frame(models, assembly, normalised)           # 1
     t1 = time.perf_counter()
-    grid = assembly_grid(assembly, frame)                                             # 2
+    grid = assembly_grid(assembly, frame, np.concatenate(tris))                       # 2
     t2 = time.perf_counter()
     y = encode(models, grid)                                                          # 3
-    present = classify_parts(models, assembly)
+    present = classify_parts(models, assembly, tris, normalised)
     t3 = time.perf_counter()
     return Condition(frame, grid, y, present,
                      {"frame": t1 - t0, "voxelize": t2 - t1, "encode": t3 - t2})
 
 
 @torch.no_grad()
-def classify_parts(models: Models, assembly: Assembly) -> set[str]:
+def classify_parts(models: Models, assembly: Assembly, tris: list[np.ndarray],
+                   normalised: dict[int, tuple]) -> set[str]:
     """Labels of the assembly's parts (their own, else the classifier's), to avoid repeats."""
     labels = set()
-    for part in assembly.parts:
+    for i, part in enumerate(assembly.parts):
         if part.label in models.labels:
             labels.add(part.label)
             continue
         try:
-            grid, _, _ = normalised_part_grid(part_triangles([part]))
+            if i not in normalised:
+                normalised[i] = normalised_part_grid(tris[i], part.name or f"part {i}")
+            grid = normalised[i][0]
         except AssemblyError:
             continue
         z = models.autoencoder.encode(prepare_volume(grid))

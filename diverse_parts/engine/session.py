@@ -124,7 +124,14 @@ class Session:
         assembly.frame = rnd.frame
         return rnd
 
-    def reroll(self, rnd: Round, index: int) -> Suggestion:
+    def condition(self, assembly: Assembly) -> pipeline.Condition:
+        """Steps 1-3 alone (frame, assembly grid, code): to rebuild a round from saved state."""
+        cond = pipeline.condition_on(self.models, assembly)
+        assembly.frame = cond.frame
+        return cond
+
+    def reroll(self, rnd: Round, index: int,
+               progress: pipeline.Progress | None = None) -> Suggestion:
         """A new sample in place of ``rnd.suggestions[index]``, unlike all the others shown."""
         if not 0 <= index < len(rnd.suggestions):
             raise AssemblyError(f"suggestion index {index} out of range 0..{len(rnd.suggestions) - 1}")
@@ -133,12 +140,14 @@ class Session:
         existing = [s.latent for s in rnd.suggestions]
         new, _, _ = pipeline.propose(self.models, rnd.cond, 1, rnd.model, seed, rnd.label,
                                      rnd.resolution, self.filters, existing=existing,
-                                     exclude=rnd.excluded or None)
+                                     exclude=rnd.excluded or None,
+                                     progress=progress or pipeline._no_progress)
         rnd.suggestions[index] = new[0]
         return new[0]
 
     def replace(self, assembly: Assembly, part_index: int, n: int = 4, model: str = "cimle",
-                seed: int = 0, resolution: int = 64) -> Round:
+                seed: int = 0, resolution: int = 64,
+                progress: pipeline.Progress | None = None) -> Round:
         """Suggestions to replace one part, conditioned on the others (same label by default)."""
         removed = assembly.parts[part_index] if 0 <= part_index < len(assembly.parts) else None
         rest = assembly.without(part_index)
@@ -150,7 +159,8 @@ class Session:
             assembly.frame = rest.frame
         z_removed, label = self._encode_part(removed, rest.frame)
         rnd = pipeline.suggest_round(self.models, rest, n, model, seed, label, resolution,
-                                     self.filters, exclude=[z_removed])
+                                     self.filters, exclude=[z_removed],
+                                     progress=progress or pipeline._no_progress)
         return rnd
 
     @torch.no_grad()
@@ -165,7 +175,8 @@ class Session:
 
     @torch.no_grad()
     def initial_parts(self, n: int = 4, seed: int = 0, label: str | None = None,
-                      frame: Frame | None = None, resolution: int = 64) -> list[Suggestion]:
+                      frame: Frame | None = None, resolution: int = 64,
+                      progress: pipeline.Progress | None = None) -> list[Suggestion]:
         """Starting parts sampled from the learned latent space (per-label Gaussian prior)."""
         pipeline.validate_n(n)
         if self.prior is None:
@@ -179,7 +190,9 @@ class Session:
         vol = torch.sigmoid(self.models.autoencoder.decode(z))
         s, t = self.models.localizer_geometry(vol)
         out = []
+        progress = progress or pipeline._no_progress
         for i in range(n):
+            progress(i / n, "decode_mesh")
             verts, faces = pipeline.mesh_latent(self.models, z[i], resolution)
             si, ti = float(s[i]), t[i].double().numpy()
             out.append(Suggestion(pipeline.to_world(verts, si, ti, frame), faces,

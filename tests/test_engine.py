@@ -1,0 +1,113 @@
+"""The suggestion engine on the shipped chair weights: frames, determinism, replace, bad input."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diverse_parts.engine.assembly import Assembly, AssemblyError, PartMesh
+from diverse_parts.engine.meshing import is_watertight
+from diverse_parts.engine.session import CategoryError, Session
+from meshes import cube
+
+WEIGHTS = Path(__file__).resolve().parents[1] / "diverse_parts" / "weights" / "chair"
+pytestmark = pytest.mark.skipif(not (WEIGHTS / "manifest.json").is_file(),
+                                reason="no shipped chair weights yet")
+
+
+@pytest.fixture(scope="module")
+def session() -> Session:
+    return Session("chair")
+
+
+def seat(scale: float = 1.0, offset=(0.0, 0.0, 0.0)) -> PartMesh:
+    v, f = cube(size=1.0)
+    v = v * (0.45, 0.42, 0.07) + (0.0, 0.0, -0.02)  # a seat-like slab, shape-frame sized
+    return PartMesh(v * scale + np.asarray(offset), f, name="seat")
+
+
+def test_same_seed_gives_bit_identical_meshes(session):
+    a = session.suggest(Assembly([seat()]), n=3, model="cimle", seed=5)
+    b = session.suggest(Assembly([seat()]), n=3, model="cimle", seed=5)
+    for x, y in zip(a.suggestions, b.suggestions):
+        assert np.array_equal(x.verts, y.verts) and np.array_equal(x.faces, y.faces)
+    c = session.suggest(Assembly([seat()]), n=3, model="cimle", seed=6)
+    assert any(not np.array_equal(x.latent, y.latent) for x, y in zip(a.suggestions,
+                                                                      c.suggestions))
+
+
+@pytest.mark.parametrize("scale", [0.01, 50.0])
+def test_frame_round_trip_under_translation_and_scale(session, scale):
+    offset = np.array([100.0, -5.0, 3.0])
+    ref = session.suggest(Assembly([seat()]), n=4, model="cimle", seed=1)
+    moved_asm = Assembly([seat(scale, offset)])
+    moved = session.suggest(moved_asm, n=4, model="cimle", seed=1)
+    assert moved_asm.frame is not None  # stored for the next call
+    assert len(moved.suggestions) == len(ref.suggestions) == 4
+    for r, m in zip(ref.suggestions, moved.suggestions):
+        assert r.label == m.label
+        np.testing.assert_allclose(m.verts, r.verts * scale + offset,
+                                   rtol=1e-6, atol=1e-6 * scale)
+
+
+def test_meshes_watertight_and_inside_their_placed_box(session):
+    rnd = session.suggest(Assembly([seat()]), n=4, model="cddpm", seed=2)
+    frame = rnd.frame
+    for s in rnd.suggestions:
+        assert is_watertight(s.faces)
+        model_pts = frame.to_model(s.verts)
+        lo, hi = s.translation - s.scale / 2, s.translation + s.scale / 2
+        tol = s.scale / 32  # half a voxel of the 64^3 part grid, and rounding
+        assert (model_pts >= lo - tol).all() and (model_pts <= hi + tol).all()
+        assert s.label in session.labels
+
+
+def test_replace_never_returns_the_removed_latent(session):
+    asm = Assembly([seat()])
+    first = session.suggest(asm, n=1, model="cimle", seed=3).suggestions[0]
+    asm = asm.with_part(first.as_part())
+    removed_latent, _ = session._encode_part(asm.parts[1], asm.frame)
+    rnd = session.replace(asm, 1, n=4, model="cimle", seed=3)
+    dim = len(removed_latent)
+    for s in rnd.suggestions:
+        assert np.linalg.norm(s.latent - removed_latent) / np.sqrt(dim) >= \
+            session.filters.min_latent_distance
+
+
+def test_reroll_differs_from_the_others(session):
+    rnd = session.suggest(Assembly([seat()]), n=3, model="cimle", seed=4)
+    before = [s.latent.copy() for s in rnd.suggestions]
+    new = session.reroll(rnd, 1)
+    assert np.array_equal(rnd.suggestions[0].latent, before[0])
+    assert np.array_equal(rnd.suggestions[2].latent, before[2])
+    assert all(not np.array_equal(new.latent, b) for b in before)
+
+
+def test_bad_input_has_clear_errors(session):
+    with pytest.raises(AssemblyError, match="empty"):
+        session.suggest(Assembly([]), n=4)
+    flat = seat()
+    flat.verts[:, 2] = 0.0
+    with pytest.raises(AssemblyError, match="seat"):
+        session.suggest(Assembly([flat]), n=4)
+    bad = seat()
+    bad.verts[0, 0] = np.nan
+    with pytest.raises(AssemblyError, match="NaN"):
+        session.suggest(Assembly([bad]), n=4)
+    with pytest.raises(AssemblyError, match="times larger"):
+        session.suggest(Assembly([seat(), seat(1000.0)]), n=4)
+    for n in (0, -1, 65):
+        with pytest.raises(AssemblyError, match="between 1 and 64"):
+            session.suggest(Assembly([seat()]), n=n)
+    with pytest.raises(AssemblyError, match="unknown suggestion model"):
+        session.suggest(Assembly([seat()]), n=2, model="vae")
+    with pytest.raises(CategoryError, match="no weights for category 'boat'"):
+        Session("boat")
+
+
+def test_initial_parts_and_synthesis(session):
+    parts = session.initial_parts(3, seed=0, label="seat")
+    assert [p.label for p in parts] == ["seat"] * 3
+    shapes = session.synthesize(iterations=2, branching=2, seed=0)
+    assert len(shapes) == 4
+    assert all(len(s.parts) == 3 for s in shapes)
+    assert len({s.path for s in shapes}) == 4
