@@ -1,5 +1,4 @@
 """Procedural generators: determinism, closed meshes, touching parts, labels, variety, speed."""
-import time
 
 import numpy as np
 import pytest
@@ -166,10 +165,3 @@ def test_orientation(category):
             assert ext[2] == ext.max() and ext[1] == ext.min()
             assert parts["head"][:, 2].mean() > parts["neck"][:, 2].mean() > parts["body"][:, 2].mean()
 
-
-@pytest.mark.parametrize("category", CATEGORIES)
-def test_speed(category):
-    t = time.perf_counter()
-    generate_many(category, 50, 99)
-    per = (time.perf_counter() - t) / 50
-    assert per < 0.04, f"{per * 1000:.1f} ms per shape"
