@@ -11,6 +11,8 @@ def _bench(argv: list[str]) -> int:
                                      description="Engine benchmarks: medians of repeated runs.")
     parser.add_argument("--voxelizer", action="store_true",
                         help="only the voxelizer (50,000 triangles to 64^3)")
+    parser.add_argument("--triangles", type=int, default=50_000,
+                        help="with --voxelizer: triangles of the test torus")
     parser.add_argument("--category", default="chair")
     parser.add_argument("--n", type=int, default=4)
     parser.add_argument("--resolution", type=int, default=64, choices=(64, 128))
@@ -24,7 +26,7 @@ def _bench(argv: list[str]) -> int:
     from .engine import benchmark
 
     if args.voxelizer:
-        vox = benchmark.bench_voxelizer(repeats=args.repeats or 15)
+        vox = benchmark.bench_voxelizer(args.triangles, repeats=args.repeats or 15)
         if args.json:
             print(json.dumps({"threads": torch.get_num_threads(), "voxelizer": vox}))
         else:
