@@ -10,6 +10,7 @@ COMMANDS = {
     "dataset": "weights_tools.dataset_cli",
     "preview": "weights_tools.preview",
     "evaluate": "weights_tools.evaluate",
+    "figures": "weights_tools.figures",
 }
 
 
