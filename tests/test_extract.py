@@ -1,5 +1,6 @@
 """Coarse-to-fine extraction matches dense evaluation and yields closed meshes."""
 import numpy as np
+import pytest
 
 from diverse_parts.engine.extract import evaluate_coarse_to_fine, extract_part_mesh
 from diverse_parts.engine.meshing import is_watertight
@@ -29,9 +30,10 @@ def thin_legs_field(p):
     return soft(d, 0.005)
 
 
-def test_matches_dense_evaluation():
+@pytest.mark.parametrize("coarse", [16, 32])
+def test_matches_dense_evaluation(coarse):
     for field in (sphere_field, thin_legs_field, thin_legs_between_coarse_centres):
-        values, stats = evaluate_coarse_to_fine(field, resolution=64, coarse=32)
+        values, stats = evaluate_coarse_to_fine(field, resolution=64, coarse=coarse)
         dense = field(voxel_centers(64, [-0.5] * 3, [0.5] * 3).reshape(-1, 3)).reshape((64,) * 3)
         assert np.array_equal(values > 0.5, dense > 0.5)
         assert stats["points_evaluated"] < 0.5 * stats["dense_points"]

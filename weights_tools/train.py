@@ -82,6 +82,11 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             except ModuleNotFoundError as e:
                 raise SystemExit(f"psn stage unavailable: {e}") from None
             results[stage] = train_psn(out, ds, psn_kinds, device, seed, epochs_scale)
+            # Flat numbers for the manifest's "metrics"; per-PSN sampling metrics under psn_<kind>.
+            flat = {k: v for k, v in results[stage].items() if not isinstance(v, dict)}
+            flat.update({f"psn_{k}": v for k, v in results[stage].items()
+                         if isinstance(v, dict) and k != "classifier"})
+            train_pcn._update_metrics(out, "psn", flat)
         elif stage == "prior":
             from weights_tools.train_prior import train_prior
 

@@ -21,7 +21,7 @@ FieldFn = Callable[[np.ndarray], np.ndarray]  # points [M, 3] -> occupancy proba
 _BOX_LO, _BOX_HI = (-0.5,) * 3, (0.5,) * 3
 
 
-def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 32,
+def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 16,
                             level: float = 0.5, band: int = 1) -> tuple[np.ndarray, dict]:
     """Field values on a ``resolution``^3 grid over the part box [-0.5, 0.5]^3.
 
@@ -62,7 +62,7 @@ def _centers_at(flat_idx: np.ndarray, res: int) -> np.ndarray:
     return (np.stack([i, j, k], axis=1).astype(np.float32) + 0.5) / res - 0.5
 
 
-def extract_part_mesh(field: FieldFn, resolution: int = 64, coarse: int = 32,
+def extract_part_mesh(field: FieldFn, resolution: int = 64, coarse: int = 16,
                       level: float = 0.5) -> tuple[np.ndarray, np.ndarray, dict]:
     """Closed mesh (verts in the part frame, faces) of ``field > level``, coarse to fine."""
     values, stats = evaluate_coarse_to_fine(field, resolution, coarse, level)

@@ -24,6 +24,7 @@ import torch
 from . import frames
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
 from .extract import extract_part_mesh
+from .meshing import MeshingError
 from .models.pcn import prepare_volume
 from .selection import FilterConfig, FilterStats, placement_scores, select_diverse
 from .voxelize import NoVolumeError, VoxelizeError, gather_triangles, voxelize_triangles
@@ -326,22 +327,37 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         allowed = ~near if allowed is None else (allowed & ~near)
     asm32 = prepare_volume(cond.grid)[0, 0].numpy() >= 0.5
     scores = placement_scores(placed[:, 0].numpy(), asm32, filters)
-    chosen, stats = select_diverse(z.numpy(), n, scores, filters, allowed=allowed,
-                                   existing=existing)                                 # 7
-    if not chosen:
-        raise AssemblyError(f"the {model} model produced no usable part for this assembly "
-                            f"(all {m} candidates decoded empty); try another seed or model")
+    # Rank every candidate (filter-passing ones first, most diverse first); mesh down the
+    # ranking until n meshes exist: the implicit decoder can find a part empty that the
+    # voxel decoder did not.
+    ranking, stats = select_diverse(z.numpy(), m, scores, filters, allowed=allowed,
+                                    existing=existing)                                # 7
+    passing = stats.kept
+    stats.kept = stats.fallback = 0
     lap("place", 0.3)
     suggestions = []
-    for k, i in enumerate(chosen):
-        verts, faces = mesh_latent(models, z[i], resolution)                          # 8
+    for rank, i in enumerate(ranking):
+        if len(suggestions) == n:
+            break
+        try:
+            verts, faces = mesh_latent(models, z[i], resolution)                      # 8
+        except MeshingError:
+            stats.empty += 1
+            continue
+        if rank < passing:
+            stats.kept += 1
+        else:
+            stats.fallback += 1
         si, ti = float(s[i]), t[i].double().numpy()
         suggestions.append(Suggestion(
             verts=to_world(verts, si, ti, cond.frame), faces=faces,                   # 9
             label=models.labels[int(labels[i])], label_prob=float(label_prob[i]),
             latent=z[i].numpy().copy(), scale=si, translation=ti,
             scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i])}))
-        lap("decode_mesh", 0.3 + 0.7 * (k + 1) / len(chosen))
+        lap("decode_mesh", 0.3 + 0.7 * len(suggestions) / n)
+    if not suggestions:
+        raise AssemblyError(f"the {model} model produced no usable part for this assembly "
+                            f"(all {m} candidates decoded empty); try another seed or model")
     return suggestions, stats.as_dict(), timings
 
 

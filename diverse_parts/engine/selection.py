@@ -17,7 +17,8 @@ class FilterConfig:
     max_overlap: float = 0.15      # fraction of the part's volume inside the assembly
     contact_voxels: int = 1        # at 32^3: the part must come this close to the assembly
     min_latent_distance: float = 0.05  # per-dimension RMS distance below which two are duplicates
-    occupancy: float = 0.5
+    # The voxel decoder is soft on thin parts (legs, slats): count a cell from this probability.
+    occupancy: float = 0.3
 
 
 @dataclass
