@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diverse_parts.engine.assembly import Assembly, Frame, PartMesh
+from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
 from diverse_parts.engine.session import Session
 from diverse_parts.render import render_contact_sheet
 
@@ -43,11 +43,19 @@ def comparison_figure(session: Session, ds, out_png: str | Path, rows: int = 4, 
         shapes.append([(v, f, label)])
         names.append(f"initial {r + 1}")
         for kind in kinds:
-            rnd = session.suggest(Assembly([PartMesh(v, f, label)], IDENTITY), n=n, model=kind,
-                                  seed=seed + r)
-            for i, sug in enumerate(rnd.suggestions):
-                shapes.append([(v, f, label), (sug.verts, sug.faces, sug.label)])
-                names.append(f"{kind} {i + 1}: {sug.label}")
+            try:
+                sugs = session.suggest(Assembly([PartMesh(v, f, label)], IDENTITY), n=n,
+                                       model=kind, seed=seed + r).suggestions
+            except AssemblyError as exc:  # shown as a gap: a model that fails is a result too
+                print(f"{kind}, initial part {r + 1}: {exc}")
+                sugs = []
+            for i in range(n):
+                if i < len(sugs):
+                    shapes.append([(v, f, label), (sugs[i].verts, sugs[i].faces, sugs[i].label)])
+                    names.append(f"{kind} {i + 1}: {sugs[i].label}")
+                else:
+                    shapes.append([(v, f, label)])
+                    names.append(f"{kind} {i + 1}: none")
     return render_contact_sheet(shapes, out_png, cols=1 + n * len(kinds), tile=150,
                                 title=f"{session.category}: initial part, then {n} suggestions "
                                       f"each from {', '.join(kinds)}", names=names)
