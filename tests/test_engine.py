@@ -1,6 +1,4 @@
 """The suggestion engine on the shipped chair weights: frames, determinism, replace, bad input."""
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -9,9 +7,6 @@ from diverse_parts.engine.meshing import is_watertight
 from diverse_parts.engine.session import CategoryError, Session
 from meshes import cube
 
-WEIGHTS = Path(__file__).resolve().parents[1] / "diverse_parts" / "weights" / "chair"
-pytestmark = pytest.mark.skipif(not (WEIGHTS / "manifest.json").is_file(),
-                                reason="no shipped chair weights yet")
 
 
 @pytest.fixture(scope="module")
