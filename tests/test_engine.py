@@ -8,7 +8,6 @@ from diverse_parts.engine.session import CategoryError, Session
 from meshes import cube
 
 
-
 @pytest.fixture(scope="module")
 def session() -> Session:
     return Session("chair")
