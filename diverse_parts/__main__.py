@@ -43,6 +43,9 @@ def _bench(argv: list[str]) -> int:
           f"median of {res['repeats']}, {res['threads']} threads, "
           f"peak RSS {res['peak_rss_mb']:.0f} MB")
     for kind, r in res["models"].items():
+        if "error" in r:
+            print(f"  {kind:6s} failed: {r['error']}")
+            continue
         paper = benchmark.PAPER_GPU_SECONDS.get(kind)
         stages = ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in r["stages_s"].items())
         ref = f"(paper, GPU: ~{paper:.0f} s)" if paper else ""

@@ -63,7 +63,7 @@ def bench_suggest(category: str = "chair", n: int = 4, resolution: int = 64, rep
     import resource
     import torch
 
-    from .assembly import Assembly, PartMesh
+    from .assembly import Assembly, AssemblyError, PartMesh
     from .session import Session
 
     session = Session(category, weights_dir=weights_dir)
@@ -80,7 +80,11 @@ def bench_suggest(category: str = "chair", n: int = 4, resolution: int = 64, rep
             rnd = session.suggest(asm, n=n, model=kind, seed=1, resolution=resolution)
             runs.append((time.perf_counter() - t0, rnd.timings))
 
-        once()  # warm-up (first-call allocations, lazy inits)
+        try:
+            once()  # warm-up (first-call allocations, lazy inits)
+        except AssemblyError as exc:  # e.g. a collapsed cGAN: reported, not timed
+            out["models"][kind] = {"error": str(exc)}
+            continue
         runs.clear()
         for _ in range(repeats):
             once()
