@@ -35,8 +35,15 @@ def weights():
     if TEST_WEIGHTS:
         os.environ[jobs.WEIGHTS_ENV] = TEST_WEIGHTS
     jobs.clear_sessions()
+    was_registered = hasattr(bpy.types.Scene, "diverse_parts")
     yield
     jobs.clear_sessions()
+    # The API registers the add-on on first use; leave Blender as this module found it, so
+    # tests that register it themselves run in any order.
+    if not was_registered and hasattr(bpy.types.Scene, "diverse_parts"):
+        import diverse_parts
+
+        diverse_parts.unregister()
     os.environ.pop(jobs.WEIGHTS_ENV, None)
     if old is not None:
         os.environ[jobs.WEIGHTS_ENV] = old

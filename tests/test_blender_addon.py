@@ -188,11 +188,13 @@ def test_flat_mesh_is_reported(addon):
     assert not _suggestions()
 
 
-def test_missing_category_is_reported(addon):
-    from diverse_parts.engine.session import available_categories
+def test_missing_category_is_reported(addon, monkeypatch, tmp_path):
+    from diverse_parts.engine import session as session_mod
 
-    if "guitar" in available_categories(os.environ.get(jobs.WEIGHTS_ENV)):
-        pytest.skip("guitar weights exist")
+    # An installation whose shipped folder lacks guitar weights (a real, empty folder).
+    monkeypatch.setattr(session_mod, "SHIPPED_WEIGHTS", tmp_path)
+    monkeypatch.delenv(jobs.WEIGHTS_ENV, raising=False)
+    jobs.clear_sessions()
     addon.diverse_parts.category = "guitar"
     _select(_box("Body"))
     with pytest.raises(RuntimeError, match="no weights for category 'guitar'"):

@@ -13,7 +13,7 @@ def test_register_unregister_twice():
     try:
         import bpy as b
         assert hasattr(b.types.Scene, "diverse_parts")
-        assert b.context.scene.diverse_parts.count == 4
+        assert b.data.scenes.new("defaults").diverse_parts.count == 4  # a fresh scene's default
     finally:
         diverse_parts.unregister()
     diverse_parts.register()
