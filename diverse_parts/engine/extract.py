@@ -42,8 +42,9 @@ def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 
         near = ndimage.binary_dilation(inside, iterations=band) & ~ndimage.binary_erosion(
             inside, iterations=band, border_value=0)
         # Structures thinner than a coarse cell may fall between coarse centres; they still
-        # raise the field there, so uncertain cells are refined too.
-        near |= values > 0.5 * level
+        # raise the field there, so uncertain outside cells are refined too (inside cells
+        # away from the surface are certain: refining them only costs time).
+        near |= (values > 0.5 * level) & ~inside
         near = ndimage.binary_dilation(near, iterations=1)
         res *= 2
         fine = values.repeat(2, 0).repeat(2, 1).repeat(2, 2)
