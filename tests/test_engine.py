@@ -59,7 +59,7 @@ def test_replace_never_returns_the_removed_latent(session):
     asm = Assembly([seat()])
     first = session.suggest(asm, n=1, model="cimle", seed=3).suggestions[0]
     asm = asm.with_part(first.as_part())
-    removed_latent, _ = session._encode_part(asm.parts[1], asm.frame)
+    removed_latent, _ = session._encode_part(asm.parts[1])
     rnd = session.replace(asm, 1, n=4, model="cimle", seed=3)
     dim = len(removed_latent)
     for s in rnd.suggestions:

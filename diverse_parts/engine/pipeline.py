@@ -265,6 +265,12 @@ def condition_on(models: Models, assembly: Assembly) -> Condition:
 
 
 @torch.no_grad()
+def code_and_label(models: Models, grid: np.ndarray) -> tuple[torch.Tensor, str]:
+    """A normalised part grid's latent [1, 128] and the classifier's label for it."""
+    z = models.autoencoder.encode(prepare_volume(grid))
+    return z, models.labels[int(models.classifier(z).argmax(1))]
+
+
 def classify_parts(models: Models, assembly: Assembly, tris: list[np.ndarray],
                    normalised: dict[int, tuple]) -> set[str]:
     """Labels of the assembly's parts (their own, else the classifier's), to avoid repeats."""
@@ -279,8 +285,7 @@ def classify_parts(models: Models, assembly: Assembly, tris: list[np.ndarray],
             grid = normalised[i][0]
         except AssemblyError:
             continue
-        z = models.autoencoder.encode(prepare_volume(grid))
-        labels.add(models.labels[int(models.classifier(z).argmax(1))])
+        labels.add(code_and_label(models, grid)[1])
     return labels
 
 

@@ -19,7 +19,6 @@ import torch
 
 from . import pipeline
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
-from .models.pcn import prepare_volume
 from .pipeline import Models, Round, Suggestion
 from .selection import FilterConfig
 from .weights import WeightsError, load_bundle
@@ -157,19 +156,17 @@ class Session:
         if rest.frame is None:
             rest.frame = pipeline.estimate_frame(self.models, assembly)
             assembly.frame = rest.frame
-        z_removed, label = self._encode_part(removed, rest.frame)
+        z_removed, label = self._encode_part(removed)
         rnd = pipeline.suggest_round(self.models, rest, n, model, seed, label, resolution,
                                      self.filters, exclude=[z_removed],
                                      progress=progress or pipeline._no_progress)
         return rnd
 
     @torch.no_grad()
-    def _encode_part(self, part: PartMesh, frame: Frame) -> tuple[np.ndarray, str]:
+    def _encode_part(self, part: PartMesh) -> tuple[np.ndarray, str]:
         grid, _, _ = pipeline.normalised_part_grid(pipeline.part_triangles([part]))
-        z = self.models.autoencoder.encode(prepare_volume(grid))
-        label = part.label if part.label in self.labels else self.labels[
-            int(self.models.classifier(z).argmax(1))]
-        return z[0].numpy(), label
+        z, predicted = pipeline.code_and_label(self.models, grid)
+        return z[0].numpy(), part.label if part.label in self.labels else predicted
 
     # -- starting parts and batch synthesis ------------------------------------------------
 
