@@ -232,8 +232,10 @@ def evaluate_pcn(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, device
         s, t = data.scale[i].to(device), data.translation[i].to(device)
         rec = torch.sigmoid(ae(vol)[0])
         ious.append(iou(binarize(rec), binarize(vol)).cpu())
-        y = ae.encode(data.others32[i].float().to(device))
-        for key, (s_hat, t_hat) in (("", loc_aware(rec, y)), ("geometry_only_", loc_geo(rec))):
+        others = data.others32[i].float().to(device)
+        y = ae.encode(others)
+        for key, (s_hat, t_hat) in (("", loc_aware(rec, y, others)),
+                                    ("geometry_only_", loc_geo(rec))):
             placed = frames.place_volume(rec, s_hat, t_hat, RES)
             acc[key][0].append(torch.linalg.vector_norm(t_hat - t, dim=1).cpu())
             acc[key][1].append(((s_hat - s).abs() / s).cpu())
@@ -257,7 +259,8 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
     tcfg = tcfg or PCNTrainConfig()
     epochs = max(1, int(round(tcfg.epochs * epochs_scale)))
     geo_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": False})
-    aw_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": True})
+    aw_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": True,
+                                        "assembly_convs": True})
     torch.manual_seed(seed)
     ae = PartAutoencoder(ae_cfg).to(device)
     loc_geo = Localizer(geo_cfg).to(device)
@@ -311,15 +314,18 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
             # detached: the localisation loss does not reshape the shared encoder.
             ae.eval()
             with torch.no_grad():
-                y = ae.encode(assembly_volumes(data, i, subset_rng).to(device))
+                asm = assembly_volumes(data, i, subset_rng).to(device)
+                y = ae.encode(asm)
             ae.train(joint)
             loc_geo.train()
             loc_aw.train()
             with torch.set_grad_enabled(joint):
                 logits, _ = ae(vol)
             loc_in = vol if teacher else torch.sigmoid(logits).detach()
-            lg = pcn_losses(logits, vol, placed_gt, *loc_geo(loc_in), s, t, tcfg.recon_loss)
-            la = pcn_losses(logits, vol, placed_gt, *loc_aw(loc_in, y), s, t, tcfg.recon_loss)
+            lg = pcn_losses(logits, vol, placed_gt, *loc_geo(loc_in), s, t, tcfg.recon_loss,
+                            tcfg.iou_weight)
+            la = pcn_losses(logits, vol, placed_gt, *loc_aw(loc_in, y, asm), s, t,
+                            tcfg.recon_loss, tcfg.iou_weight)
             loss = lg["recon"] + sum(lg[k] + la[k] for k in ("placed", "scale", "translation"))
             for o in opts.values():
                 o.zero_grad(set_to_none=True)

@@ -180,13 +180,17 @@ def sample_candidates(models: Models, model: str, y: torch.Tensor, m: int,
 
 
 @torch.no_grad()
-def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor
+def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor,
+                   assembly_vol: torch.Tensor | None = None
                    ) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Labels, label probabilities, (s, t) and placed volumes of candidate latents."""
+    """Labels, label probabilities, (s, t) and placed volumes of candidate latents.
+
+    ``assembly_vol [1,1,32,32,32]``: the volume y encodes, for localisers that also see it."""
     probs = torch.softmax(models.classifier(z), dim=1)
     vol = torch.sigmoid(models.autoencoder.decode(z))
     yy = y.expand(len(z), -1)
-    s, t = (models.localizer(vol, yy) if models.assembly_aware else models.localizer(vol))
+    asm = None if assembly_vol is None else assembly_vol.expand(len(z), -1, -1, -1, -1)
+    s, t = (models.localizer(vol, yy, asm) if models.assembly_aware else models.localizer(vol))
     placed = frames.place_volume(vol, s, t)
     return probs.argmax(1).numpy(), probs.max(1).values.numpy(), s, t, placed
 
@@ -316,7 +320,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     m = max(n * oversample, n + 8)
     z = sample_candidates(models, model, cond.y, m, gen)                              # 4
     lap("sample", 0.2)
-    labels, label_prob, s, t, placed = name_and_place(models, z, cond.y)              # 5-6
+    labels, label_prob, s, t, placed = name_and_place(models, z, cond.y,
+                                                      prepare_volume(cond.grid))      # 5-6
     if label is not None:
         allowed = labels == models.labels.index(label)
     else:

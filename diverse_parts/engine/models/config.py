@@ -52,6 +52,10 @@ class LocalizerConfig(ConfigBase):
     hidden: tuple = (128, 64)
     latent_dim: int = 128
     assembly_aware: bool = False
+    # assembly-aware only: a second conv stack also sees the assembly volume itself (shape
+    # frame), so placement can reason about where the other parts are, not only their code.
+    # False for weights trained before it existed (their configs lack the key).
+    assembly_convs: bool = False
     leaky: float = 0.2
 
 
@@ -77,7 +81,10 @@ class PCNTrainConfig(ConfigBase):
     teacher_forcing_frac: float = 0.3
     # last fraction: AE frozen, only the localisers train (the paper's "STN only" phase)
     loc_only_frac: float = 0.2
-    recon_loss: str = "bce"  # or "mse"
+    # "bce+iou": BCE plus a soft-IoU term (weight iou_weight). Measured on chairs, 4 epochs:
+    # test IoU 0.48 against 0.33 for BCE alone; thin parts stop collapsing to empty.
+    recon_loss: str = "bce+iou"  # or "bce", "mse"
+    iou_weight: float = 0.5
     weight_decay: float = 0.0
 
 

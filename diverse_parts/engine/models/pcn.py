@@ -48,9 +48,8 @@ def iou(pred: Tensor, target: Tensor) -> Tensor:
     return torch.where(union > 0, inter / union.clamp(min=1), torch.ones_like(union))
 
 
-def _conv_stack(channels: tuple, leaky: float) -> nn.Sequential:
+def _conv_stack(channels: tuple, leaky: float, cin: int = 1) -> nn.Sequential:
     layers = []
-    cin = 1
     for c in channels:
         layers += [nn.Conv3d(cin, c, 4, stride=2, padding=1, bias=False), nn.BatchNorm3d(c),
                    nn.LeakyReLU(leaky)]
@@ -115,7 +114,11 @@ class Localizer(nn.Module):
         n = len(cfg.channels)
         bottom = cfg.res >> n
         self.convs = _conv_stack(cfg.channels, cfg.leaky)
-        dims = [cfg.channels[-1] * bottom ** 3 + (cfg.latent_dim if cfg.assembly_aware else 0)]
+        feat = cfg.channels[-1] * bottom ** 3
+        self.assembly_convs = (_conv_stack(cfg.channels, cfg.leaky)
+                               if cfg.assembly_aware and cfg.assembly_convs else None)
+        dims = [feat * (2 if self.assembly_convs is not None else 1)
+                + (cfg.latent_dim if cfg.assembly_aware else 0)]
         dims += list(cfg.hidden)
         fcs = []
         for a, b in zip(dims[:-1], dims[1:]):
@@ -126,34 +129,47 @@ class Localizer(nn.Module):
         nn.init.zeros_(self.fc[-1].weight)
         nn.init.zeros_(self.fc[-1].bias)
 
-    def forward(self, vol: Tensor, y: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def forward(self, vol: Tensor, y: Tensor | None = None, assembly: Tensor | None = None
+                ) -> tuple[Tensor, Tensor]:
+        """``assembly [B,1,res,res,res]``: the assembly volume y encodes (needed only when the
+        config has ``assembly_convs``)."""
         h = self.convs(vol).flatten(1)
         if self.cfg.assembly_aware:
             if y is None:
                 raise ValueError("assembly-aware localiser needs the assembly code y")
-            h = torch.cat([h, y], dim=1)
+            parts = [h, y]
+            if self.assembly_convs is not None:
+                if assembly is None:
+                    raise ValueError("this localiser also needs the assembly volume")
+                parts.insert(1, self.assembly_convs(assembly).flatten(1))
+            h = torch.cat(parts, dim=1)
         out = self.fc(h)
         return torch.sigmoid(out[:, 0]), 0.5 * torch.tanh(out[:, 1:])
 
-    def place(self, vol: Tensor, y: Tensor | None = None, out_res: int | None = None
-              ) -> tuple[Tensor, Tensor, Tensor]:
+    def place(self, vol: Tensor, y: Tensor | None = None, out_res: int | None = None,
+              assembly: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """Predict (s, t) and resample ``vol`` into the shape grid: ``(placed, s, t)``."""
-        s, t = self(vol, y)
+        s, t = self(vol, y, assembly)
         return frames.place_volume(vol, s, t, out_res), s, t
 
 
 def pcn_losses(ae_logits: Tensor, part: Tensor, placed_gt: Tensor, s_hat: Tensor, t_hat: Tensor,
-               s: Tensor, t: Tensor, recon: str = "bce") -> dict[str, Tensor]:
+               s: Tensor, t: Tensor, recon: str = "bce", iou_weight: float = 0.5
+               ) -> dict[str, Tensor]:
     """The paper's per-sample loss, averaged over the batch.
 
     recon(part, reconstruction) + MSE(placed part, placed reconstruction) + |s - s_hat|
     + ||t - t_hat||_2 (a per-sample Euclidean norm, not one norm over the batch).
     """
-    if recon == "bce":
+    if recon in ("bce", "bce+iou"):
         l_rec = F.binary_cross_entropy_with_logits(ae_logits, part, reduction="none")
     else:
         l_rec = (torch.sigmoid(ae_logits) - part) ** 2
     l_rec = l_rec.flatten(1).mean(1)
+    if recon == "bce+iou":  # soft IoU: the metric itself, weighted so thin parts count
+        p, g = torch.sigmoid(ae_logits).flatten(1), part.flatten(1)
+        inter = (p * g).sum(1)
+        l_rec = l_rec + iou_weight * (1 - inter / (p + g - p * g).sum(1).clamp(min=1e-6))
     placed = frames.place_volume(torch.sigmoid(ae_logits), s_hat, t_hat, placed_gt.shape[-1])
     l_placed = ((placed - placed_gt) ** 2).flatten(1).mean(1)
     l_s = (s - s_hat).abs()

@@ -1,6 +1,9 @@
 """Conditional GAN PSN: G([y, noise]) -> z, D([y, z]) -> logit, non-saturating loss.
 
-The paper reports mode collapse for this model; it is kept as a baseline of the study.
+Plus a pix2pix-style L1 term ``l1_weight * |G(y, noise) - z|``: with the adversarial loss alone
+our first CPU-trained generators left the latent manifold (every candidate decoded empty). The L1
+term keeps samples on it; like the paper's cGAN it still collapses in diversity (the noise is
+largely ignored), which is the behaviour this baseline of the study is meant to show.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ class CGANConfig(PSNConfig):
     lr_d: float = 1e-4
     epochs: int = 200
     betas: tuple[float, float] = (0.5, 0.999)  # usual GAN Adam momentum
+    l1_weight: float = 10.0
 
 
 class CGAN(PSNBase):
@@ -45,8 +49,12 @@ class CGAN(PSNBase):
         fake = self.generate(yn, noise)
         # discriminator sees a detached fake; generator loss is the non-saturating -log D(G)
         d_loss = F.softplus(-self.critic(yn, z)).mean() + F.softplus(self.critic(yn, fake.detach())).mean()
-        g_loss = F.softplus(-self.critic(yn, fake)).mean()
+        g_loss = self._g_loss(yn, fake, z)
         return {"loss": g_loss + d_loss, "g_loss": g_loss, "d_loss": d_loss}
+
+    def _g_loss(self, yn: torch.Tensor, fake: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        adv = F.softplus(-self.critic(yn, fake)).mean()
+        return adv + self.config.l1_weight * (fake - z).abs().mean()
 
     def make_optimizers(self) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer]:
         c = self.config
@@ -64,7 +72,7 @@ class CGAN(PSNBase):
         opt_d.zero_grad(set_to_none=True)
         d_loss.backward()
         opt_d.step()
-        g_loss = F.softplus(-self.critic(yn, fake)).mean()
+        g_loss = self._g_loss(yn, fake, z)
         opt_g.zero_grad(set_to_none=True)
         g_loss.backward()  # also fills D grads; zeroed at D's next step, never applied
         opt_g.step()
