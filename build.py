@@ -20,6 +20,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import tomllib
 import venv
 import zipfile
@@ -60,7 +61,7 @@ def setup() -> None:
 # ---- the extension zip ---------------------------------------------------------------------
 #
 # The zip is built by Blender's own extension tool (bl_pkg's blender_ext.py, shipped in the bpy
-# package) from a staged directory, build/stage/: the package's files (the contents of
+# package) from a staged directory, build/stage-XXXX/: the package's files (the contents of
 # diverse_parts/, so that __init__.py sits beside the manifest, as Blender expects), a copy of
 # blender_manifest.toml with "platforms", "wheels" and an explicit [build] "paths" list filled
 # in, and wheels/. tests/, weights_tools/, docs/ and the dev files are never staged.
@@ -71,7 +72,7 @@ def setup() -> None:
 #
 # The version lives in one place: blender_manifest.toml's "version" (the zip's name reads it).
 
-STAGE = ROOT / "build" / "stage"
+BUILD = ROOT / "build"  # holds the stage while building: build/stage-XXXX/, removed after
 WHEELS = ROOT / "wheels"
 MANIFEST = ROOT / "blender_manifest.toml"
 PACKAGE = ROOT / "diverse_parts"
@@ -175,7 +176,7 @@ def fetch_wheels(platform: str) -> list[Path]:
     missing = sorted(set(pins) - set(have))
     if missing:
         sys.exit(f"build.py: no {platform} wheel for {', '.join(missing)} in {folder}")
-    return [have[name] for name in pins]
+    return sorted(have.values(), key=lambda w: w.name)
 
 
 def package_files() -> list[str]:
@@ -266,20 +267,20 @@ def build_zip(argv: list[str]) -> int:
     for platform in platforms:
         wheels = fetch_wheels(platform)
         zip_path = output_dir / f"{manifest['id']}-{manifest['version']}-{platform.replace('-', '_')}.zip"
-        if STAGE.exists():
-            shutil.rmtree(STAGE)
+        BUILD.mkdir(exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix="stage-", dir=BUILD))  # its name is not in the zip
         try:
             for rel in files:
-                _stage_file(PACKAGE / rel, STAGE / rel)
+                _stage_file(PACKAGE / rel, stage / rel)
             for w in wheels:
-                _stage_file(w, STAGE / "wheels" / w.name)
+                _stage_file(w, stage / "wheels" / w.name)
             text = staged_manifest([platform], [f"./wheels/{w.name}" for w in wheels], files)
-            _stage_file(None, STAGE / MANIFEST.name, text.encode())
+            _stage_file(None, stage / MANIFEST.name, text.encode())
             env = dict(os.environ, TZ="UTC")  # zip entries store local time: make it fixed
-            rc = run([venv_python(), tool, "build", "--source-dir", STAGE,
+            rc = run([venv_python(), tool, "build", "--source-dir", stage,
                       "--output-filepath", zip_path, "--valid-tags", tags], env=env)
         finally:
-            shutil.rmtree(STAGE, ignore_errors=True)
+            shutil.rmtree(stage, ignore_errors=True)
         if rc != 0:
             print(f"build.py: building {zip_path.name} failed", file=sys.stderr)
             return rc
