@@ -42,7 +42,7 @@ def test_same_seed_same_bytes(built, tmp_path):
     a, summary, _ = built
     s2 = preprocess(SHAPES, "chair", tmp_path, samples=1024, seed=3, progress=False)
     assert s2.hash == summary.hash
-    for f in ("parts.npz", "shapes.npz", "meshes.npz", "meta.json"):
+    for f in ("parts.npz", "shapes.npz", "meshes.npz", "fractions.npz", "meta.json"):
         assert (a / f).read_bytes() == (tmp_path / f).read_bytes(), f
 
 
@@ -74,7 +74,7 @@ def test_frames(built):
 
 def test_placement_round_trip(built):
     _, _, d = built
-    ious = [iou(place_grid(d.part_grids(p), d.scale[p], d.translation[p]), d.placed_grids(p))
+    ious = [iou(place_grid(d.part_fractions(p), d.scale[p], d.translation[p]), d.placed_grids(p))
             for p in range(d.n_parts)]
     # Two quantisations (part grid, then shape grid) can each move a face by half a voxel, so a
     # 15-voxel slab may lose 2 voxels (IoU ~0.87); on average the round trip is >= 0.9.
@@ -103,16 +103,37 @@ def test_samples_agree_with_grid(built):
         assert far.mean() > 0.95
 
 
-def test_procedural_chairs_shape_iou(tmp_path):
+@pytest.mark.parametrize("category", ["chair", "airplane", "guitar"])
+def test_procedural_round_trip(tmp_path, category):
+    """Normalised grid -> (s, t) -> placed grid reproduces the stored placed grid.
+
+    Resampled from the stored sub-voxel fractions: the mean part IoU is >= 0.9 and every part
+    survives; whole shapes (union of the parts) >= 0.9 on average. The binary grid alone does
+    measurably worse (thin parts: its faces are known only to half a voxel)."""
     procedural = pytest.importorskip("weights_tools.procedural")
-    shapes = procedural.generate_many("chair", 2, seed=0)
-    preprocess(shapes, "chair", tmp_path, samples=256, progress=False)
+    shapes = procedural.generate_many(category, 8, seed=0)
+    preprocess(shapes, category, tmp_path, samples=256, progress=False)
     d = load_dataset(tmp_path)
+    assert d.meta["format_version"] == 2 and (tmp_path / "fractions.npz").is_file()
+    part_iou, binary_iou, shape_iou = [], [], []
     for i in range(len(d)):
         ps = list(d.parts_of_shape(i))
-        placed = np.logical_or.reduce([place_grid(d.part_grids(p), d.scale[p], d.translation[p])
-                                       for p in ps])
-        assert iou(placed, d.placed_grids(ps).any(0)) >= 0.8
+        placed = [place_grid(d.part_fractions(p), d.scale[p], d.translation[p]) for p in ps]
+        for p, g in zip(ps, placed):
+            assert d.placed_grids(p).any(), (category, i, d.label_name(p))
+            part_iou.append(iou(g, d.placed_grids(p)))
+            binary_iou.append(iou(place_grid(d.part_grids(p), d.scale[p], d.translation[p]),
+                                  d.placed_grids(p)))
+        shape_iou.append(iou(np.logical_or.reduce(placed), d.placed_grids(ps).any(0)))
+    print(category, "part IoU mean", np.mean(part_iou), "binary", np.mean(binary_iou),
+          "shape IoU mean", np.mean(shape_iou), "min", np.min(shape_iou))
+    assert np.mean(part_iou) >= 0.9, np.round(part_iou, 3)
+    assert np.mean(shape_iou) >= 0.9 and np.min(shape_iou) >= 0.85, np.round(shape_iou, 3)
+    assert np.mean(part_iou) > np.mean(binary_iou)
+    # fractions agree with the binary grid where they are certain
+    f = d.part_fractions(ps[0])
+    g = d.part_grids(ps[0])
+    assert ((f == 1) <= g).all() and ((f == 0) <= ~g).all()
 
 
 def test_bad_shapes_skipped(tmp_path):

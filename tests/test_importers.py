@@ -35,7 +35,7 @@ def test_pqnet_fixtures(tmp_path):
         parts = list(d.parts_of_shape(i))
         assert len(parts) == n
         for k, p in enumerate(parts):
-            placed = place_grid(d.part_grids(p), d.scale[p], d.translation[p])
+            placed = place_grid(d.part_fractions(p), d.scale[p], d.translation[p])
             assert iou(placed, mask == k + 1) >= 0.9, (name, k)
     # Our frame is Z up: every chair is tall along Z.
     assert np.ptp(d.surface_points[:, :, 2], axis=1).min() > 0.3

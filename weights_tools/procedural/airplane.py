@@ -12,6 +12,7 @@ from ..shapes import Part
 
 WING_TYPES = ("straight", "swept", "delta")
 TAIL_TYPES = ("conventional", "t_tail", "v_tail")
+MIN_THICKNESS = 0.035  # of the airplane's extent (span or length): 2.2 voxels at 64^3
 ENGINE_LAYOUTS = ("under2", "under4", "rear2")
 
 
@@ -49,12 +50,12 @@ class _Body:
         return pm.loft(rings, start=(0, self.ys[0], self.zs[0]))
 
 
-def _lifting(left_tip, root, right_tip, chords, thick) -> pm.Mesh:
+def _lifting(left_tip, root, right_tip, chords, thick, min_thickness=0.0) -> pm.Mesh:
     """One closed surface from left tip through the root to the right tip (chord along +Y)."""
     secs = []
     for le, c in zip((left_tip, root, right_tip), chords):
         secs.append((le, c, (0, 1, 0), (0, 0, 1)))
-    return pm.wing_panel(secs, thick=thick, n=10)
+    return pm.wing_panel(secs, thick=thick, n=10, min_thickness=min_thickness)
 
 
 def generate(rng: np.random.Generator) -> tuple[list[Part], dict]:
@@ -70,6 +71,9 @@ def generate(rng: np.random.Generator) -> tuple[list[Part], dict]:
         sweep, taper, c_root, b = rng.uniform(45, 62), rng.uniform(0.04, 0.15), rng.uniform(0.35, 0.5), rng.uniform(0.2, 0.32)
     c_root *= L
     b *= L
+    # Lifting surfaces at least ~2.2 voxels thick in the 64^3 shape grid: real airfoils are
+    # thinner, but thinner parts vanish from the voxel grids the models learn from.
+    t_min = MIN_THICKNESS * max(L, 2 * b)
     tan_sw = np.tan(np.radians(sweep))
     dihedral = float(rng.uniform(-3, 7))
     tan_dh = np.tan(np.radians(dihedral))
@@ -81,7 +85,7 @@ def generate(rng: np.random.Generator) -> tuple[list[Part], dict]:
         y_le = -L / 2 + L * rng.uniform(0.45, 0.55) - c_root * 0.5
     t_w = float(rng.uniform(0.08, 0.13))
     tip_le = lambda sx: (sx * b, y_le + b * tan_sw, z_m + b * tan_dh)
-    wings = _lifting(tip_le(-1), (0, y_le, z_m), tip_le(1), (c_root * taper, c_root, c_root * taper), t_w)
+    wings = _lifting(tip_le(-1), (0, y_le, z_m), tip_le(1), (c_root * taper, c_root, c_root * taper), t_w, t_min)
 
     # Tail: vertical fin (always except V-tail) plus horizontal stabilizer.
     tail_type = TAIL_TYPES[rng.integers(3)]
@@ -106,11 +110,11 @@ def generate(rng: np.random.Generator) -> tuple[list[Part], dict]:
             le = (sx * bv * np.cos(g), y_r + abs(sx) * bv * sw_s, z_r + abs(sx) * bv * np.sin(g))
             tdir = (0, 0, 1) if sx == 0 else (-sx * np.sin(g), 0, np.cos(g))
             secs.append((le, cs * (ts if sx else 1.0), (0, 1, 0), tdir))
-        comps.append(pm.wing_panel(secs, thick=0.1))
+        comps.append(pm.wing_panel(secs, thick=0.1, min_thickness=t_min))
     else:
         fin = [((0, y_fin, z_fin), cf, (0, 1, 0), (1, 0, 0)),
                ((0, y_fin + hf * sw_f, z_fin + hf), cf * tf, (0, 1, 0), (1, 0, 0))]
-        comps.append(pm.wing_panel(fin, thick=0.11))
+        comps.append(pm.wing_panel(fin, thick=0.11, min_thickness=t_min))
         if tail_type == "conventional":
             y_s = L / 2 - cs * 1.05
             z_s = body.z(y_s + cs * 0.5)
@@ -119,7 +123,7 @@ def generate(rng: np.random.Generator) -> tuple[list[Part], dict]:
             z_s = z_fin + hf - 0.03 * cf * tf
             bs *= 0.85
         comps.append(_lifting((-bs, y_s + bs * sw_s, z_s), (0, y_s, z_s), (bs, y_s + bs * sw_s, z_s),
-                              (cs * ts, cs, cs * ts), 0.1))
+                              (cs * ts, cs, cs * ts), 0.1, t_min))
     parts = [Part("body", *body.mesh()), Part("wings", *wings), Part("tail", *pm.merge(comps))]
     p = dict(length=L, body_radius=R, wing_type=wing_type, sweep=float(sweep), taper=float(taper),
              root_chord=float(c_root), half_span=float(b), dihedral=dihedral, mount=mount,

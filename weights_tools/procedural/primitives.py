@@ -219,15 +219,17 @@ def airfoil2d(chord: float, thick: float, n: int = 10) -> np.ndarray:
     return np.concatenate([upper, [[0.0, 0.0]], lower]) * chord
 
 
-def wing_panel(sections: list[tuple], thick: float = 0.1, n: int = 10) -> Mesh:
+def wing_panel(sections: list[tuple], thick: float = 0.1, n: int = 10,
+               min_thickness: float = 0.0) -> Mesh:
     """Loft airfoil sections into a closed lifting surface.
 
     ``sections``: list of (le_point [3], chord, chord_dir [3], thick_dir [3]); the airfoil at each
     section starts at le_point and runs along chord_dir, with thickness along thick_dir.
+    ``thick`` is relative to the chord; ``min_thickness`` (absolute) thickens small sections.
     """
-    foil = airfoil2d(1.0, thick, n)
     rings = []
     for le, chord, cdir, tdir in sections:
+        foil = airfoil2d(1.0, max(thick, min_thickness / max(chord, 1e-9)), n)
         rings.append(plane_points(foil * chord, le, cdir, tdir))
     # The fan centre at 30% chord lies inside the convex foil.
     c0 = np.asarray(sections[0][0], float) + 0.3 * sections[0][1] * np.asarray(sections[0][2], float)
