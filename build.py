@@ -242,6 +242,16 @@ def bl_pkg_tool() -> tuple[Path, Path]:
     sys.exit(f"build.py: no bl_pkg/cli/blender_ext.py in the bpy package at {out}")
 
 
+def _uncommitted(paths: list[Path]) -> list[str]:
+    """Files among ``paths`` that differ from git's HEAD (empty outside a git checkout)."""
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--", *map(str, paths)], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return []
+    return [ln[3:] for ln in out.stdout.splitlines()] if out.returncode == 0 else []
+
+
 def build_zip(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="build.py zip", description="Build the extension zip.")
     parser.add_argument("--platform", default=DEFAULT_PLATFORM,
@@ -260,6 +270,10 @@ def build_zip(argv: list[str]) -> int:
 
     files = package_files()
     tool, tags = bl_pkg_tool()
+    dirty = _uncommitted([PACKAGE, MANIFEST, REQUIREMENTS, Path(__file__)])
+    if dirty:  # the zip is built from the working tree, not from HEAD
+        print(f"build.py: warning: uncommitted changes go into the zip: {', '.join(dirty)}",
+              flush=True)
     zips = []
     # One stage and one build per platform (not blender_ext.py's --split-platforms: with an
     # explicit [build] paths list it filters the wrong entries as wheels). Each zip's manifest
