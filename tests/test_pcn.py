@@ -1,5 +1,6 @@
 """PCN, frames and implicit decoder on toy data (tiny models, a few seconds each)."""
 import numpy as np
+import pytest
 import torch
 
 from diverse_parts.engine import frames
@@ -135,6 +136,31 @@ def test_implicit_decoder_latent_terms_match_concat():
     for lin in dec.layers[1:]:
         h = torch.nn.functional.leaky_relu(lin(torch.cat([h, pts, zz], -1)), 0.02)
     assert torch.allclose(out, dec.out(h)[..., 0], atol=1e-5)
+
+
+def test_implicit_decoder_voxel_prior_matches_concat():
+    torch.manual_seed(0)
+    dec = ImplicitDecoder(ImplicitConfig(latent_dim=16, hidden=(32, 16), voxel_prior=True))
+    pts = torch.rand(2, 40, 3) - 0.5
+    z, prior = torch.rand(2, 16), torch.rand(2, 40)
+    zz = z[:, None].expand(-1, 40, -1)
+    x = torch.cat([pts, prior[..., None]], -1)
+    h = torch.nn.functional.leaky_relu(dec.layers[0](torch.cat([x, zz], -1)), 0.02)
+    h = torch.nn.functional.leaky_relu(dec.layers[1](torch.cat([h, x, zz], -1)), 0.02)
+    assert torch.allclose(dec(pts, z, prior), dec.out(h)[..., 0], atol=1e-5)
+    with pytest.raises(ValueError, match="voxel prior"):
+        dec(pts, z)
+
+
+def test_sample_volume_hits_voxel_centres():
+    from diverse_parts.engine.frames import grid_centres, sample_volume
+
+    vol = torch.rand(2, 1, 8, 8, 8)
+    pts = grid_centres(8)[None].expand(2, -1, -1)
+    assert torch.allclose(sample_volume(vol, pts), vol.reshape(2, -1), atol=1e-6)
+    # halfway between two x-neighbours: their mean (x is the first grid axis)
+    mid = (pts[:, :1] + torch.tensor([1 / 16, 0, 0]))
+    assert torch.allclose(sample_volume(vol, mid)[:, 0], vol[:, 0, :2, 0, 0].mean(1), atol=1e-6)
 
 
 def test_grid_centres_order():

@@ -375,6 +375,14 @@ def _part_latents(ae, data: PartData, device, bs: int = 128) -> torch.Tensor:
     return torch.cat(out)
 
 
+@torch.no_grad()
+def _voxel_priors(ae, z: torch.Tensor, device, bs: int = 128) -> torch.Tensor:
+    """The PCN's reconstruction of each latent, ``float16 [P, 1, 32, 32, 32]`` in [0, 1]."""
+    ae.eval()
+    return torch.cat([torch.sigmoid(ae.decode(z[a:a + bs].to(device))).half().cpu()
+                      for a in range(0, z.shape[0], bs)])
+
+
 def _coarse_targets(data: PartData, res: int) -> torch.Tensor:
     """Occupancy [P, res^3] (bool) at the voxel centres of a coarse res^3 grid (>= 0.5 pooled)."""
     if res == RES:
@@ -385,7 +393,7 @@ def _coarse_targets(data: PartData, res: int) -> torch.Tensor:
 
 @torch.no_grad()
 def evaluate_decoder(dec, z: torch.Tensor, data: PartData, idx: np.ndarray, device,
-                     chunk: int = 65536) -> float:
+                     chunk: int = 65536, priors: torch.Tensor | None = None) -> float:
     """Mean IoU of the decoder at the 64^3 voxel centres (threshold 0.5) vs the GT part grid."""
     dec.eval()
     pts = frames.grid_centres(data.res64).to(device)
@@ -393,8 +401,13 @@ def evaluate_decoder(dec, z: torch.Tensor, data: PartData, idx: np.ndarray, devi
     for p in idx:
         gt = torch.from_numpy(_unpack(data.part64[p:p + 1], data.res64).reshape(-1))
         terms = dec.latent_terms(z[p:p + 1].to(device))
-        pred = torch.cat([dec.forward_terms(pts[None, a:a + chunk], terms)[0] >= 0
-                          for a in range(0, pts.shape[0], chunk)]).cpu()
+        vol = None if priors is None else priors[p:p + 1].float().to(device)
+        pred = []
+        for a in range(0, pts.shape[0], chunk):
+            q = pts[None, a:a + chunk]
+            prior = None if vol is None else frames.sample_volume(vol, q)
+            pred.append(dec.forward_terms(q, terms, prior)[0] >= 0)
+        pred = torch.cat(pred).cpu()
         ious.append(iou(pred[None], gt[None]))
     return float(torch.cat(ious).mean())
 
@@ -413,7 +426,8 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
                              device=device)
     z_all = _part_latents(ae, data, device)
     tcfg = tcfg or DecoderTrainConfig()
-    cfg = cfg or ImplicitConfig(latent_dim=ae.cfg.latent_dim)
+    cfg = cfg or ImplicitConfig(latent_dim=ae.cfg.latent_dim, voxel_prior=True)
+    priors = _voxel_priors(ae, z_all, device) if cfg.voxel_prior else None
     epochs = max(1, int(round(tcfg.epochs * epochs_scale)))
     e16 = int(epochs * tcfg.frac_16)
     e32 = e16 + int(epochs * tcfg.frac_32)
@@ -473,7 +487,10 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
                     ti = torch.from_numpy(i)[:, None]
                     pts = torch.cat([pts, s_pts[ti, k]], 1)
                     occ = torch.cat([occ, s_occ[ti, k]], 1)
-            logits = dec(pts.to(device), z_all[i].to(device))
+            pts = pts.to(device)
+            prior = (None if priors is None else
+                     frames.sample_volume(priors[torch.from_numpy(i)].float().to(device), pts))
+            logits = dec(pts, z_all[i].to(device), prior)
             loss = F.binary_cross_entropy_with_logits(logits, occ.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -490,7 +507,8 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
         _save_ckpt(ckpt_path, {"epoch": epoch + 1, "config": json.dumps(full_cfg, sort_keys=True),
                                "dec": dec.state_dict(), "opt": opt.state_dict()})
     t0 = time.time()
-    metrics = {"decoder_iou": evaluate_decoder(dec, z_all, data, eval_idx, device),
+    metrics = {"decoder_iou": evaluate_decoder(dec, z_all, data, eval_idx, device,
+                                               priors=priors),
                "decoder_iou_parts": int(len(eval_idx))}
     metrics["decoder_eval_seconds"] = time.time() - t0
     log.write(test=metrics)

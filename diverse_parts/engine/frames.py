@@ -50,6 +50,15 @@ def place_volume(part_vol: Tensor, s: Tensor, t: Tensor, out_res: int | None = N
     return F.grid_sample(part_vol, grid, mode=mode, padding_mode="zeros", align_corners=False)
 
 
+def sample_volume(vol: Tensor, points: Tensor) -> Tensor:
+    """Trilinear values of ``vol [B, 1, X, Y, Z]`` (grid over [-0.5, 0.5]^3) at part-frame
+    ``points [B, M, 3]`` (x, y, z) -> ``[B, M]``; clamped to the border outside the box."""
+    b, m = points.shape[:2]
+    g = (2.0 * points[..., [2, 1, 0]]).reshape(b, 1, 1, m, 3).to(vol.dtype)
+    out = F.grid_sample(vol, g, mode="bilinear", padding_mode="border", align_corners=False)
+    return out.reshape(b, m)
+
+
 def place_points(q: Tensor, s: Tensor, t: Tensor) -> Tensor:
     """Part-frame points ``q [B, M, 3]`` (x, y, z) -> shape frame: ``s q + t``."""
     return q * s.reshape(-1, 1, 1) + t.reshape(-1, 1, 3)

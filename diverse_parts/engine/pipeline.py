@@ -200,10 +200,13 @@ def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor,
 @torch.no_grad()
 def mesh_latent(models: Models, z: torch.Tensor, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     terms = models.decoder.latent_terms(z[None])
+    prior_vol = (torch.sigmoid(models.autoencoder.decode(z[None]))
+                 if models.decoder.cfg.voxel_prior else None)
 
     def field(points: np.ndarray) -> np.ndarray:
         pts = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32))[None]
-        return torch.sigmoid(models.decoder.forward_terms(pts, terms))[0].numpy()
+        prior = None if prior_vol is None else frames.sample_volume(prior_vol, pts)
+        return torch.sigmoid(models.decoder.forward_terms(pts, terms, prior))[0].numpy()
 
     verts, faces, _ = extract_part_mesh(field, resolution=resolution)
     return verts, faces

@@ -65,6 +65,10 @@ class ImplicitConfig(ConfigBase):
     latent_dim: int = 128
     hidden: tuple = (256, 256, 128)
     leaky: float = 0.02
+    # Also feed every layer the PCN's own 32^3 reconstruction of z, sampled trilinearly at the
+    # point: the MLP then refines a field that is already about right instead of learning it
+    # from z alone (which 2-core training budgets leave badly underfit). False for old weights.
+    voxel_prior: bool = False
 
 
 @dataclass

@@ -23,8 +23,9 @@ class ImplicitDecoder(nn.Module):
         self.cfg = cfg = cfg or ImplicitConfig()
         self.layers = nn.ModuleList()
         prev = 0
+        self.n_point = 3 + (1 if cfg.voxel_prior else 0)  # xyz (+ the voxel prior)
         for w in cfg.hidden:
-            self.layers.append(nn.Linear(prev + 3 + cfg.latent_dim, w))
+            self.layers.append(nn.Linear(prev + self.n_point + cfg.latent_dim, w))
             prev = w
         self.out = nn.Linear(prev, 1)
 
@@ -33,18 +34,25 @@ class ImplicitDecoder(nn.Module):
         d = self.cfg.latent_dim
         return [F.linear(z, lin.weight[:, -d:], lin.bias) for lin in self.layers]
 
-    def forward_terms(self, points: Tensor, terms: list[Tensor]) -> Tensor:
-        """Decode ``points [B, M, 3]`` given ``latent_terms(z)``; returns logits ``[B, M]``."""
-        d = self.cfg.latent_dim
+    def forward_terms(self, points: Tensor, terms: list[Tensor], prior: Tensor | None = None
+                      ) -> Tensor:
+        """Decode ``points [B, M, 3]`` given ``latent_terms(z)``; returns logits ``[B, M]``.
+
+        ``prior [B, M]``: the voxel prior at the points (configs with ``voxel_prior``)."""
+        d, k = self.cfg.latent_dim, self.n_point
+        if self.cfg.voxel_prior:
+            if prior is None:
+                raise ValueError("this decoder needs the voxel prior at the points")
+            points = torch.cat([points, prior[..., None].to(points.dtype)], -1)
         h = None
         for lin, zt in zip(self.layers, terms):
             w = lin.weight
-            nh = w.shape[1] - 3 - d
-            pre = F.linear(points, w[:, nh:nh + 3]) + zt[:, None, :]
+            nh = w.shape[1] - k - d
+            pre = F.linear(points, w[:, nh:nh + k]) + zt[:, None, :]
             if h is not None:
                 pre = pre + F.linear(h, w[:, :nh])
             h = F.leaky_relu(pre, self.cfg.leaky)
         return self.out(h)[..., 0]
 
-    def forward(self, points: Tensor, z: Tensor) -> Tensor:
-        return self.forward_terms(points, self.latent_terms(z))
+    def forward(self, points: Tensor, z: Tensor, prior: Tensor | None = None) -> Tensor:
+        return self.forward_terms(points, self.latent_terms(z), prior)
