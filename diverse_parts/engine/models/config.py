@@ -63,7 +63,9 @@ class LocalizerConfig(ConfigBase):
 class ImplicitConfig(ConfigBase):
     """IM-NET style decoder; (xyz, z) re-concatenated at every hidden layer."""
     latent_dim: int = 128
-    hidden: tuple = (256, 256, 128)
+    # Decoding is ~75 % of a suggestion round on a CPU; 192-192-96 costs ~57k multiply-adds
+    # per point against ~100k for 256-256-128 (the voxel prior carries most of the shape).
+    hidden: tuple = (192, 192, 96)
     leaky: float = 0.02
     # Also feed every layer the PCN's own 32^3 reconstruction of z, sampled trilinearly at the
     # point: the MLP then refines a field that is already about right instead of learning it
