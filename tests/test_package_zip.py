@@ -105,7 +105,9 @@ def built(tmp_path_factory):
         pytest.skip("the install test needs the linux-x64 wheels' platform")
     a, log_a = _build(tmp_path_factory.mktemp("zip_a"))
     b, _ = _build(tmp_path_factory.mktemp("zip_b"))
-    return a, b, log_a
+    yield a, b, log_a
+    for z in (a, b):  # ~290 MiB each: do not leave them in pytest's kept temp dirs
+        z.unlink(missing_ok=True)
 
 
 def _members(path: Path) -> list[tuple]:
