@@ -116,10 +116,9 @@ def save_blend(path: Path) -> None:
 
 def label_rgb(label: str) -> tuple[float, float, float]:
     """The colour of the label's material (renders match the .blend)."""
-    from .blender.scene import LABEL_COLOURS
     from .render import label_color
 
-    return LABEL_COLOURS.get(label, label_color(label))
+    return label_color(label)
 
 
 # ---- generate ------------------------------------------------------------------------------

@@ -469,6 +469,25 @@ def place_grid(part_grid: np.ndarray, s: float, t: Sequence[float], out_res: int
     return out[0, 0].numpy() > 0.5
 
 
+def round_trip_iou(ds: "Dataset", shapes_idx: Sequence[int] | None = None) -> dict:
+    """Placement round trip of the parts of ``shapes_idx`` (default all shapes): normalised
+    fractions -> (s, t) -> placed grid, vs the stored placed grid. Mean/min part IoU and mean
+    whole-shape IoU (union of the parts)."""
+    parts, shapes, binary = [], [], []
+    for i in (range(len(ds)) if shapes_idx is None else shapes_idx):
+        ps = list(ds.parts_of_shape(i))
+        placed = [place_grid(ds.part_fractions(p), ds.scale[p], ds.translation[p]) for p in ps]
+        stored = ds.placed_grids(ps)
+        parts += [iou(g, h) for g, h in zip(placed, stored)]
+        binary += [iou(place_grid(ds.part_grids(p), ds.scale[p], ds.translation[p]), h)
+                   for p, h in zip(ps, stored)]
+        shapes.append(iou(np.logical_or.reduce(placed), stored.any(0)))
+    return {"part_mean": float(np.mean(parts)), "part_min": float(np.min(parts)),
+            "binary_part_mean": float(np.mean(binary)),
+            "part_below_0.9": float(np.mean(np.asarray(parts) < 0.9)),
+            "shape_mean": float(np.mean(shapes)), "shape_min": float(np.min(shapes))}
+
+
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 1.0

@@ -45,7 +45,7 @@ def main(argv: list[str]) -> int:
         p.error(f"input not found: {imported}")
     if a.collection and not a.from_blend:
         p.error("--collection only applies with --from-blend")
-    from .dataset import DatasetError, preprocess
+    from .dataset import DatasetError, load_dataset, preprocess, round_trip_iou
 
     kw = dict(resolution=a.resolution, samples=a.samples, seed=a.seed,
               progress=not a.no_progress)
@@ -68,4 +68,10 @@ def main(argv: list[str]) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     print(summary.report())
+    ds = load_dataset(summary.out_dir)
+    rt = round_trip_iou(ds, ds.test_shapes)
+    print("placement round trip on the test split (fractions -> (s, t) -> placed grid): "
+          "part IoU mean "
+          f"{rt['part_mean']:.3f} (min {rt['part_min']:.3f}, {100 * rt['part_below_0.9']:.0f} % "
+          f"below 0.9), shape IoU mean {rt['shape_mean']:.3f} (min {rt['shape_min']:.3f})")
     return 0

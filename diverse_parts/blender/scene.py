@@ -16,6 +16,7 @@ import numpy as np
 
 from ..engine.assembly import AssemblyError, Frame, PartMesh
 from ..engine.pipeline import Suggestion
+from ..render import label_color
 
 ASSEMBLY = "DP Assembly"
 SUGGESTIONS = "DP Suggestions"
@@ -28,12 +29,6 @@ PROP_INSTANCE = "dp_instance"
 SCENE_FRAME = "dp_frame"
 SCENE_ROUND = "dp_round"
 
-LABEL_COLOURS = {
-    "seat": (0.85, 0.45, 0.20), "back": (0.25, 0.55, 0.85), "legs": (0.35, 0.70, 0.35),
-    "arms": (0.80, 0.30, 0.55), "body": (0.85, 0.45, 0.20), "wings": (0.25, 0.55, 0.85),
-    "tail": (0.35, 0.70, 0.35), "engines": (0.80, 0.30, 0.55), "neck": (0.25, 0.55, 0.85),
-    "head": (0.35, 0.70, 0.35),
-}
 
 
 # ---- collections ---------------------------------------------------------------------------
@@ -184,7 +179,7 @@ def label_material(label: str) -> bpy.types.Material:
     mat = bpy.data.materials.get(name)
     if mat is None:
         mat = bpy.data.materials.new(name)
-        rgb = LABEL_COLOURS.get(label, (0.6, 0.6, 0.6))
+        rgb = label_color(label)  # one palette for materials and contact sheets
         mat.diffuse_color = (*rgb, 1.0)   # viewport / Workbench colour
         if bpy.app.version < (5, 0, 0):  # 5.0 materials always have nodes (use_nodes deprecated)
             mat.use_nodes = True
