@@ -45,3 +45,23 @@ def test_128_and_closed_mesh():
     r = np.linalg.norm(verts - (0.05, -0.1, 0.0), axis=1)
     assert abs(r.mean() - 0.3) < 0.01
     assert stats["points_evaluated"] < 0.2 * 128 ** 3
+
+
+def test_hint_recovers_a_part_thinner_than_a_coarse_cell():
+    from diverse_parts.engine.extract import evaluate_coarse_to_fine
+
+    # a rod along z, 0.024 thick: every 16^3 centre sees p < 0.05, so the coarse pass misses it
+    def field(p):
+        d = np.maximum(np.abs(p[:, 0] - 0.01), np.abs(p[:, 1] - 0.01))
+        return 1.0 / (1.0 + np.exp(-(0.012 - d) * 400.0))
+
+    dense = field(voxel_centers(64, (-0.5,) * 3, (0.5,) * 3).reshape(-1, 3)).reshape((64,) * 3)
+    plain, _ = evaluate_coarse_to_fine(field, 64)
+    hint = np.zeros((16,) * 3, bool)
+    hint[8, 8, :] = True  # the coarse cells the rod runs through
+    hinted, stats = evaluate_coarse_to_fine(field, 64, hint=hint)
+    assert (dense > 0.5).sum() > 0 and (plain > 0.5).sum() < (dense > 0.5).sum()
+    assert ((hinted > 0.5) == (dense > 0.5)).all()
+    assert stats["points_evaluated"] < 64 ** 3 / 4
+    with pytest.raises(ValueError):
+        evaluate_coarse_to_fine(field, 64, hint=np.zeros((8,) * 3, bool))

@@ -22,12 +22,18 @@ _BOX_LO, _BOX_HI = (-0.5,) * 3, (0.5,) * 3
 
 
 def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 16,
-                            level: float = 0.5, band: int = 1) -> tuple[np.ndarray, dict]:
+                            level: float = 0.5, band: int = 1, hint: np.ndarray | None = None
+                            ) -> tuple[np.ndarray, dict]:
     """Field values on a ``resolution``^3 grid over the part box [-0.5, 0.5]^3.
 
     Returns (values float32 [R, R, R], stats) where stats counts the points evaluated.
-    ``resolution`` must be ``coarse`` times a power of two.
+    ``resolution`` must be ``coarse`` times a power of two. ``hint``: optional bool
+    ``[coarse]^3`` of cells that may hold the part even where the coarse field says empty (the
+    PCN's voxel reconstruction): parts thinner than a coarse cell (a guitar neck, chair legs)
+    otherwise lose whatever falls between the coarse centres.
     """
+    if hint is not None and hint.shape != (coarse,) * 3:
+        raise ValueError(f"hint must be {coarse}^3, got {hint.shape}")
     if resolution < coarse or resolution % coarse or (resolution // coarse) & (
             resolution // coarse - 1):
         raise ValueError(f"resolution {resolution} must be {coarse} times a power of two")
@@ -45,6 +51,8 @@ def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 
         # raise the field there, so uncertain outside cells are refined too (inside cells
         # away from the surface are certain: refining them only costs time).
         near |= (values > 0.5 * level) & ~inside
+        if hint is not None and res == coarse:
+            near |= hint & ~inside
         near = ndimage.binary_dilation(near, iterations=1)
         res *= 2
         fine = values.repeat(2, 0).repeat(2, 1).repeat(2, 2)
@@ -64,8 +72,9 @@ def _centers_at(flat_idx: np.ndarray, res: int) -> np.ndarray:
 
 
 def extract_part_mesh(field: FieldFn, resolution: int = 64, coarse: int = 16,
-                      level: float = 0.5) -> tuple[np.ndarray, np.ndarray, dict]:
+                      level: float = 0.5, hint: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Closed mesh (verts in the part frame, faces) of ``field > level``, coarse to fine."""
-    values, stats = evaluate_coarse_to_fine(field, resolution, coarse, level)
+    values, stats = evaluate_coarse_to_fine(field, resolution, coarse, level, hint=hint)
     verts, faces = grid_to_mesh(values, _BOX_LO, _BOX_HI, level=level)
     return verts, faces, stats

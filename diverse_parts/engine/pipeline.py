@@ -32,6 +32,7 @@ from .voxelize import NoVolumeError, VoxelizeError, gather_triangles, voxelize_t
 GRID = 64          # shape/part grids handed to the encoder (pooled to the conv resolution)
 MAX_N = 64
 SHAPE_BOX = ((-0.5,) * 3, (0.5,) * 3)
+HINT_LEVEL = 0.2  # voxel-reconstruction probability that marks a coarse cell for refinement
 
 
 @dataclass
@@ -200,15 +201,18 @@ def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor,
 @torch.no_grad()
 def mesh_latent(models: Models, z: torch.Tensor, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     terms = models.decoder.latent_terms(z[None])
-    prior_vol = (torch.sigmoid(models.autoencoder.decode(z[None]))
-                 if models.decoder.cfg.voxel_prior else None)
+    vox = torch.sigmoid(models.autoencoder.decode(z[None]))  # the PCN's 32^3 reconstruction
+    prior_vol = vox if models.decoder.cfg.voxel_prior else None
+    # coarse cells (16^3) the voxel reconstruction puts anything in: refined even where the
+    # implicit field's coarse samples miss a thin part
+    hint = (torch.nn.functional.max_pool3d(vox, 2)[0, 0] >= HINT_LEVEL).numpy()
 
     def field(points: np.ndarray) -> np.ndarray:
         pts = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32))[None]
         prior = None if prior_vol is None else frames.sample_volume(prior_vol, pts)
         return torch.sigmoid(models.decoder.forward_terms(pts, terms, prior))[0].numpy()
 
-    verts, faces, _ = extract_part_mesh(field, resolution=resolution)
+    verts, faces, _ = extract_part_mesh(field, resolution=resolution, hint=hint)
     return verts, faces
 
 
