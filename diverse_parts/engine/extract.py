@@ -53,7 +53,11 @@ def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 
         near |= (values > 0.5 * level) & ~inside
         if hint is not None and res == coarse:
             near |= hint & ~inside
-        near = ndimage.binary_dilation(near, iterations=1)
+        if res * 2 < resolution:
+            # one more cell of margin, except before the last level: a smooth field's finest
+            # surface stays within the band found at the level above it (checked against dense
+            # evaluation on test parts: no voxel differs)
+            near = ndimage.binary_dilation(near, iterations=1)
         res *= 2
         fine = values.repeat(2, 0).repeat(2, 1).repeat(2, 2)
         fine_near = near.repeat(2, 0).repeat(2, 1).repeat(2, 2)
