@@ -183,8 +183,10 @@ def sample_candidates(models: Models, model: str, y: torch.Tensor, m: int,
 @torch.no_grad()
 def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor,
                    assembly_vol: torch.Tensor | None = None
-                   ) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Labels, label probabilities, (s, t) and placed volumes of candidate latents.
+                   ) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor,
+                              torch.Tensor]:
+    """Labels, label probabilities, (s, t), placed volumes and the voxel reconstructions
+    ``[m,1,32,32,32]`` of candidate latents.
 
     ``assembly_vol [1,1,32,32,32]``: the volume y encodes, for localisers that also see it."""
     probs = torch.softmax(models.classifier(z), dim=1)
@@ -193,15 +195,19 @@ def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor,
     asm = None if assembly_vol is None else assembly_vol.expand(len(z), -1, -1, -1, -1)
     s, t = (models.localizer(vol, yy, asm) if models.assembly_aware else models.localizer(vol))
     placed = frames.place_volume(vol, s, t)
-    return probs.argmax(1).numpy(), probs.max(1).values.numpy(), s, t, placed
+    return probs.argmax(1).numpy(), probs.max(1).values.numpy(), s, t, placed, vol
 
 
 # ---- 8-9. mesh and return --------------------------------------------------------------------
 
 @torch.no_grad()
-def mesh_latent(models: Models, z: torch.Tensor, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+def mesh_latent(models: Models, z: torch.Tensor, resolution: int,
+                vox: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Mesh of one latent in the part frame; ``vox [1,1,32,32,32]``: its voxel reconstruction
+    when the caller already has it."""
     terms = models.decoder.latent_terms(z[None])
-    vox = torch.sigmoid(models.autoencoder.decode(z[None]))  # the PCN's 32^3 reconstruction
+    if vox is None:
+        vox = torch.sigmoid(models.autoencoder.decode(z[None]))  # the PCN's 32^3 reconstruction
     prior_vol = vox if models.decoder.cfg.voxel_prior else None
     # coarse cells (16^3) the voxel reconstruction puts anything in: refined even where the
     # implicit field's coarse samples miss a thin part
@@ -327,8 +333,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     m = max(n * oversample, n + 8)
     z = sample_candidates(models, model, cond.y, m, gen)                              # 4
     lap("sample", 0.2)
-    labels, label_prob, s, t, placed = name_and_place(models, z, cond.y,
-                                                      prepare_volume(cond.grid))      # 5-6
+    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y,
+                                                           prepare_volume(cond.grid))  # 5-6
     if label is not None:
         allowed = labels == models.labels.index(label)
     else:
@@ -357,7 +363,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         if len(suggestions) == n:
             break
         try:
-            verts, faces = mesh_latent(models, z[i], resolution)                      # 8
+            verts, faces = mesh_latent(models, z[i], resolution, vox[i:i + 1])        # 8
         except MeshingError:
             stats.empty += 1
             continue

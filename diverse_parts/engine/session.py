@@ -190,7 +190,7 @@ class Session:
         progress = progress or pipeline._no_progress
         for i in range(n):
             progress(i / n, "decode_mesh")
-            verts, faces = pipeline.mesh_latent(self.models, z[i], resolution)
+            verts, faces = pipeline.mesh_latent(self.models, z[i], resolution, vol[i:i + 1])
             si, ti = float(s[i]), t[i].double().numpy()
             out.append(Suggestion(pipeline.to_world(verts, si, ti, frame), faces,
                                   self.labels[int(labels[i])], 1.0, z[i].numpy().copy(), si, ti))
