@@ -56,3 +56,14 @@ def test_placement_scores_measure_overlap_and_contact():
     sc = placement_scores(placed, asm, FilterConfig())
     assert np.allclose(sc.overlap, [0.5, 0.0, 0.0])
     assert list(sc.contact) == [True, True, False]
+
+
+def test_fallback_prefers_the_wanted_label_over_placement():
+    rng = np.random.default_rng(1)
+    z = rng.random((6, 8))
+    # candidates 0-2 have the wanted label but float; 3-5 touch the assembly with another label
+    sc = scores(6, contact=[False, False, False, True, True, True])
+    allowed = np.array([True, True, True, False, False, False])
+    chosen, stats = select_diverse(z, 2, sc, FilterConfig(), allowed=allowed)
+    assert stats.kept == 0 and stats.fallback == 2
+    assert set(chosen) <= {0, 1, 2}

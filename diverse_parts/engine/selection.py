@@ -113,9 +113,11 @@ def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: Fi
     stats.duplicate = len(dup)
     stats.kept = len(chosen)
     if len(chosen) < n:
-        # Too few passed: fill with the least bad of the rest, farthest first, never empty.
+        # Too few passed: fill with the least bad of the rest, farthest first, never empty;
+        # a wanted label (requested, or one the assembly lacks) before any placement concern.
         rest = [i for i in range(m) if i not in chosen and not empty[i]]
-        rest.sort(key=lambda i: (scores.overlap[i] > cfg.max_overlap, not scores.contact[i],
+        rest.sort(key=lambda i: (allowed is not None and not allowed[i],
+                                 scores.overlap[i] > cfg.max_overlap, not scores.contact[i],
                                  -min_dist(i)))
         for i in rest[: n - len(chosen)]:
             chosen.append(i)
