@@ -142,12 +142,14 @@ def test_implicit_decoder_voxel_prior_matches_concat():
     torch.manual_seed(0)
     dec = ImplicitDecoder(ImplicitConfig(latent_dim=16, hidden=(32, 16), voxel_prior=True))
     pts = torch.rand(2, 40, 3) - 0.5
-    z, prior = torch.rand(2, 16), torch.rand(2, 40)
+    from diverse_parts.engine.frames import sample_volume
+
+    z, vox = torch.rand(2, 16), torch.rand(2, 1, 8, 8, 8)
     zz = z[:, None].expand(-1, 40, -1)
-    x = torch.cat([pts, prior[..., None]], -1)
+    x = torch.cat([pts, sample_volume(vox, pts)[..., None]], -1)
     h = torch.nn.functional.leaky_relu(dec.layers[0](torch.cat([x, zz], -1)), 0.02)
     h = torch.nn.functional.leaky_relu(dec.layers[1](torch.cat([h, x, zz], -1)), 0.02)
-    assert torch.allclose(dec(pts, z, prior), dec.out(h)[..., 0], atol=1e-5)
+    assert torch.allclose(dec(pts, z, vox), dec.out(h)[..., 0], atol=1e-5)
     with pytest.raises(ValueError, match="voxel prior"):
         dec(pts, z)
 

@@ -402,12 +402,8 @@ def evaluate_decoder(dec, z: torch.Tensor, data: PartData, idx: np.ndarray, devi
         gt = torch.from_numpy(_unpack(data.part64[p:p + 1], data.res64).reshape(-1))
         terms = dec.latent_terms(z[p:p + 1].to(device))
         vol = None if priors is None else priors[p:p + 1].float().to(device)
-        pred = []
-        for a in range(0, pts.shape[0], chunk):
-            q = pts[None, a:a + chunk]
-            prior = None if vol is None else frames.sample_volume(vol, q)
-            pred.append(dec.forward_terms(q, terms, prior)[0] >= 0)
-        pred = torch.cat(pred).cpu()
+        pred = torch.cat([dec.forward_terms(pts[None, a:a + chunk], terms, vol)[0] >= 0
+                          for a in range(0, pts.shape[0], chunk)]).cpu()
         ious.append(iou(pred[None], gt[None]))
     return float(torch.cat(ious).mean())
 
@@ -487,10 +483,8 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
                     ti = torch.from_numpy(i)[:, None]
                     pts = torch.cat([pts, s_pts[ti, k]], 1)
                     occ = torch.cat([occ, s_occ[ti, k]], 1)
-            pts = pts.to(device)
-            prior = (None if priors is None else
-                     frames.sample_volume(priors[torch.from_numpy(i)].float().to(device), pts))
-            logits = dec(pts, z_all[i].to(device), prior)
+            vox = None if priors is None else priors[torch.from_numpy(i)].float().to(device)
+            logits = dec(pts.to(device), z_all[i].to(device), vox)
             loss = F.binary_cross_entropy_with_logits(logits, occ.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()

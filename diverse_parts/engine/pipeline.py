@@ -208,15 +208,13 @@ def mesh_latent(models: Models, z: torch.Tensor, resolution: int,
     terms = models.decoder.latent_terms(z[None])
     if vox is None:
         vox = torch.sigmoid(models.autoencoder.decode(z[None]))  # the PCN's 32^3 reconstruction
-    prior_vol = vox if models.decoder.cfg.voxel_prior else None
     # coarse cells (16^3) the voxel reconstruction puts anything in: refined even where the
     # implicit field's coarse samples miss a thin part
     hint = (torch.nn.functional.max_pool3d(vox, 2)[0, 0] >= HINT_LEVEL).numpy()
 
     def field(points: np.ndarray) -> np.ndarray:
         pts = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32))[None]
-        prior = None if prior_vol is None else frames.sample_volume(prior_vol, pts)
-        return torch.sigmoid(models.decoder.forward_terms(pts, terms, prior))[0].numpy()
+        return torch.sigmoid(models.decoder.forward_terms(pts, terms, vox))[0].numpy()
 
     verts, faces, _ = extract_part_mesh(field, resolution=resolution, hint=hint)
     return verts, faces
@@ -333,8 +331,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     m = max(n * oversample, n + 8)
     z = sample_candidates(models, model, cond.y, m, gen)                              # 4
     lap("sample", 0.2)
-    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y,
-                                                           prepare_volume(cond.grid))  # 5-6
+    asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
+    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y, asm_vol)  # 5-6
     if label is not None:
         allowed = labels == models.labels.index(label)
     else:
@@ -348,7 +346,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         d = np.linalg.norm(z.numpy()[:, None] - ex[None], axis=2).min(1) / np.sqrt(z.shape[1])
         near = d < filters.min_latent_distance
         allowed = ~near if allowed is None else (allowed & ~near)
-    asm32 = prepare_volume(cond.grid)[0, 0].numpy() >= 0.5
+    asm32 = asm_vol[0, 0].numpy() >= 0.5
     scores = placement_scores(placed[:, 0].numpy(), asm32, filters)
     # Rank every candidate (filter-passing ones first, most diverse first); mesh down the
     # ranking until n meshes exist: the implicit decoder can find a part empty that the

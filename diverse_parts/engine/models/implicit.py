@@ -10,6 +10,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .. import frames
 from .config import ImplicitConfig
 
 Tensor = torch.Tensor
@@ -34,15 +35,17 @@ class ImplicitDecoder(nn.Module):
         d = self.cfg.latent_dim
         return [F.linear(z, lin.weight[:, -d:], lin.bias) for lin in self.layers]
 
-    def forward_terms(self, points: Tensor, terms: list[Tensor], prior: Tensor | None = None
+    def forward_terms(self, points: Tensor, terms: list[Tensor], vox: Tensor | None = None
                       ) -> Tensor:
         """Decode ``points [B, M, 3]`` given ``latent_terms(z)``; returns logits ``[B, M]``.
 
-        ``prior [B, M]``: the voxel prior at the points (configs with ``voxel_prior``)."""
+        ``vox [B, 1, 32, 32, 32]``: the PCN's reconstruction of z, sampled here at the points
+        (configs with ``voxel_prior``; ignored otherwise)."""
         d, k = self.cfg.latent_dim, self.n_point
         if self.cfg.voxel_prior:
-            if prior is None:
-                raise ValueError("this decoder needs the voxel prior at the points")
+            if vox is None:
+                raise ValueError("this decoder needs the voxel prior volume")
+            prior = frames.sample_volume(vox, points)
             points = torch.cat([points, prior[..., None].to(points.dtype)], -1)
         h = None
         for lin, zt in zip(self.layers, terms):
@@ -54,5 +57,5 @@ class ImplicitDecoder(nn.Module):
             h = F.leaky_relu(pre, self.cfg.leaky)
         return self.out(h)[..., 0]
 
-    def forward(self, points: Tensor, z: Tensor, prior: Tensor | None = None) -> Tensor:
-        return self.forward_terms(points, self.latent_terms(z), prior)
+    def forward(self, points: Tensor, z: Tensor, vox: Tensor | None = None) -> Tensor:
+        return self.forward_terms(points, self.latent_terms(z), vox)
