@@ -65,3 +65,77 @@ def test_hint_recovers_a_part_thinner_than_a_coarse_cell():
     assert stats["points_evaluated"] < 64 ** 3 / 4
     with pytest.raises(ValueError):
         evaluate_coarse_to_fine(field, 64, hint=np.zeros((8,) * 3, bool))
+
+
+def _box_sdf(p, centre, half):
+    return np.max(np.abs(p - centre) - half, axis=1)
+
+
+def chair_with_speck_field(p):
+    # A seat slab (~7000 voxels at 64^3), 4 detached legs below it (~900 each: more than 5 % of
+    # the seat, so all 4 must stay) and a small floating speck (~30-60 voxels) above, centred
+    # on a 16^3 cell centre so the coarse pass sees it.
+    d = _box_sdf(p, (0.0, 0.0, 0.09), (0.3, 0.3, 0.04))
+    for cx in (-0.22, 0.22):
+        for cy in (-0.22, 0.22):
+            d = np.minimum(d, _box_sdf(p, (cx, cy, -0.21), (0.05, 0.05, 0.19)))
+    d = np.minimum(d, _box_sdf(p, (0.28125, 0.28125, 0.34375), (0.03, 0.03, 0.03)))
+    return soft(d, 0.005)
+
+
+def mesh_components(verts, faces):
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    adj = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
+                     shape=(len(verts), len(verts)))
+    n, labels = connected_components(adj, directed=False)
+    return n, labels
+
+
+def test_floating_speck_dropped_legs_kept():
+    from diverse_parts.engine.extract import MIN_COMPONENT_FRACTION, drop_small_components
+    from diverse_parts.engine.meshing import grid_to_mesh
+
+    values, _ = evaluate_coarse_to_fine(chair_with_speck_field, 64)
+    # without the cleanup the mesh has 6 pieces: seat, 4 legs, speck
+    raw_v, raw_f = grid_to_mesh(values, (-0.5,) * 3, (0.5,) * 3)
+    n_raw, raw_labels = mesh_components(raw_v, raw_f)
+    assert n_raw == 6
+
+    verts, faces, stats = extract_part_mesh(chair_with_speck_field, resolution=64)
+    assert is_watertight(faces)
+    n, labels = mesh_components(verts, faces)
+    assert n == 5
+    assert stats["components"] == 6 and stats["components_dropped"] == 1
+    assert 0 < stats["voxels_dropped"] < 100
+    # nothing left near the speck; something at each leg and on the seat
+    assert not (np.abs(verts - (0.28125, 0.28125, 0.34375)).max(axis=1) < 0.06).any()
+    for cx in (-0.22, 0.22):
+        for cy in (-0.22, 0.22):
+            assert (np.abs(verts[:, :2] - (cx, cy)).max(axis=1) < 0.06).any()
+    centres = np.array([verts[labels == c].mean(axis=0) for c in range(n)])
+    assert (centres[:, 2] > 0).sum() == 1 and (centres[:, 2] < 0).sum() == 4  # seat, legs
+
+    # the kept surfaces are exactly the raw ones, only the speck's vertices are gone
+    speck = np.argmax([np.linalg.norm(raw_v[raw_labels == c].mean(axis=0)
+                                      - (0.28125, 0.28125, 0.34375)) < 0.05
+                       for c in range(n_raw)])
+    kept_raw = raw_v[raw_labels != speck]
+    assert len(kept_raw) == len(verts)
+    assert np.array_equal(np.unique(kept_raw, axis=0), np.unique(verts, axis=0))
+
+    # the grid cleanup on its own: a fraction of the largest, not only the largest
+    grid = np.zeros((32,) * 3, np.float32)
+    grid[2:30, 2:30, 20:24] = 1.0                                 # 3136 voxels
+    for i, j in ((3, 3), (3, 25), (25, 3), (25, 25)):
+        grid[i:i + 4, j:j + 4, 4:16] = 1.0                        # 192 each (> 5 %)
+    grid[15, 15, 28] = 1.0                                        # 1 voxel (< 5 %)
+    grid[16, 16, 29] = 1.0                                        # diagonal: same component
+    cleaned, s = drop_small_components(grid, 0.5)
+    assert s == {"components": 6, "components_dropped": 1, "voxels_dropped": 2}
+    assert cleaned[15, 15, 28] == 0 and cleaned[16, 16, 29] == 0
+    assert np.array_equal(cleaned[:, :, :27], grid[:, :, :27])
+    assert drop_small_components(grid, 0.5, 0.0)[1]["components_dropped"] == 0
+    assert MIN_COMPONENT_FRACTION == 0.05

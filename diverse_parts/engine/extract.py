@@ -3,8 +3,10 @@
 Dense evaluation of a 64^3 (or 128^3) grid is the method's slowest step on a CPU. The field is
 evaluated on a coarse grid first; each finer level evaluates only the cells within a band
 around the coarse surface and fills the rest from the coarse values, which are far from the
-iso-level there. The result is meshed by marching cubes over the whole fine grid, so the mesh is
-closed even where the part touches the box.
+iso-level there. Occupied components much smaller than the part's largest one (floating blobs
+the decoder leaves around a chair back, detached bits near a tail) are dropped, and the result is
+meshed by marching cubes over the whole fine grid, so the mesh is closed even where the part
+touches the box.
 """
 from __future__ import annotations
 
@@ -19,6 +21,15 @@ from .voxelize import voxel_centers
 FieldFn = Callable[[np.ndarray], np.ndarray]  # points [M, 3] -> occupancy probability [M]
 
 _BOX_LO, _BOX_HI = (-0.5,) * 3, (0.5,) * 3
+
+# A decoded part sometimes comes out fragmented: a main slab plus small floating blobs, detached
+# specks near an airplane tail or a wing tip. Occupied components (26-connected voxels) smaller
+# than this fraction of the part's largest component are dropped before meshing. It is a
+# fraction of the largest, not "keep only the largest": one part can legitimately be several
+# similar-sized pieces (a chair's 4 legs, a pair of wings or arms), and each of those is far
+# above 5 % of the biggest one, while the decoder's stray blobs are far below it.
+MIN_COMPONENT_FRACTION = 0.05
+_CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
 
 
 def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 16,
@@ -75,10 +86,45 @@ def _centers_at(flat_idx: np.ndarray, res: int) -> np.ndarray:
     return (np.stack([i, j, k], axis=1).astype(np.float32) + 0.5) / res - 0.5
 
 
+def drop_small_components(values: np.ndarray, level: float = 0.5,
+                          min_fraction: float = MIN_COMPONENT_FRACTION
+                          ) -> tuple[np.ndarray, dict]:
+    """``values`` with the occupied components smaller than ``min_fraction`` of the largest set
+    to outside.
+
+    Components are 26-connected sets of voxels with ``values > level``. Only the dropped voxels
+    change (to the grid's minimum value, which is outside): a dropped voxel is never
+    26-adjacent to a kept one, so no marching-cubes cell around a kept component sees a
+    changed value and the kept surfaces are exactly what they were. Returns (a new array,
+    stats with the components found, components dropped and voxels dropped).
+    """
+    labels, n = ndimage.label(values > level, structure=_CONNECTIVITY_26)
+    stats = {"components": int(n), "components_dropped": 0, "voxels_dropped": 0}
+    if n <= 1:
+        return values, stats
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0  # background
+    small = sizes < min_fraction * sizes.max()
+    small[0] = False
+    if not small.any():
+        return values, stats
+    dropped = small[labels]
+    out = values.copy()
+    # there are outside voxels (they separate the components), so the minimum is <= level
+    out[dropped] = values.min()
+    stats.update(components_dropped=int(small.sum()), voxels_dropped=int(dropped.sum()))
+    return out, stats
+
+
 def extract_part_mesh(field: FieldFn, resolution: int = 64, coarse: int = 16,
-                      level: float = 0.5, hint: np.ndarray | None = None
+                      level: float = 0.5, hint: np.ndarray | None = None,
+                      min_component_fraction: float = MIN_COMPONENT_FRACTION
                       ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Closed mesh (verts in the part frame, faces) of ``field > level``, coarse to fine."""
+    """Closed mesh (verts in the part frame, faces) of ``field > level``, coarse to fine,
+    without the components smaller than ``min_component_fraction`` of the largest (0: keep
+    all)."""
     values, stats = evaluate_coarse_to_fine(field, resolution, coarse, level, hint=hint)
+    values, cleanup = drop_small_components(values, level, min_component_fraction)
+    stats.update(cleanup)
     verts, faces = grid_to_mesh(values, _BOX_LO, _BOX_HI, level=level)
     return verts, faces, stats
