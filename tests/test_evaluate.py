@@ -131,18 +131,32 @@ def test_report_replaces_only_its_section(tmp_path):
 
 
 WEIGHTS = ROOT / "diverse_parts" / "weights" / "chair"
-DATA = ROOT / "data" / "chair"
 
 
-@pytest.mark.skipif(not ((WEIGHTS / "manifest.json").is_file()
-                         and (DATA / "meta.json").is_file()),
-                    reason="needs shipped chair weights and data/chair")
 def test_cli_on_three_shapes(tmp_path):
+    """The CLI end to end on shipped weights and a small fresh procedural dataset; the JSON
+    has the issue's shape (diversity / counts / synthesis / placement_failures, paper names)."""
+    from weights_tools.procedural import generate_many
+
+    data = tmp_path / "chair"
+    preprocess(generate_many("chair", 15, seed=3), "chair", data, source="procedural",
+               resolution=64, samples=256, seed=3, progress=False)
     out = tmp_path / "out.json"
-    rc = E.main(["--category", "chair", "--weights", str(WEIGHTS), "--data", str(DATA),
-                 "--json", str(out), "--n", "3", "--psn", "cimle",
-                 "--sections", "diversity,placement", "--retrieval-pairs-per-shape", "2"])
+    rc = E.main(["--category", "chair", "--weights", str(WEIGHTS), "--data", str(data),
+                 "--json", str(out), "--n", "3", "--psn", "cimle", "--psn", "cgan",
+                 "--sections", "diversity,synthesis,placement",
+                 "--retrieval-pairs-per-shape", "2", "--baseline-seconds", "5",
+                 "--train-baselines", "--baseline-dir", str(tmp_path / "baselines")])
     assert rc == 0
     r = json.loads(out.read_text())
-    assert r["diversity"]["cimle"]["rounds"] == 3
-    assert r["placement"]["shapes"] == 3
+    assert r["category"] == "chair"
+    assert set(r["diversity"]) == {"cimle", "cgan", "retrieval"}
+    assert all(set(v) == {"ed", "cd", "emd"} and v["cd"] > 0 for v in r["diversity"].values())
+    assert all(set(v) == {"vd", "sd", "vq", "pq"} for v in r["counts"].values())
+    assert all(0 <= c <= 4 for v in r["counts"].values() for c in v.values())
+    assert {"cimle", "cgan", "retrieval", "training_set", "imnet_baseline"} <= set(r["synthesis"])
+    for v in r["synthesis"].values():
+        assert 0 <= v["cov"] <= 100 and v["mmd"] >= 0 and 0 <= v["nna"] <= 100
+    assert set(r["placement_failures"]) == {"assembly_aware", "geometry_only"}
+    assert all(0 <= k <= 3 for k in r["placement_failures"].values())
+    assert r["details"]["diversity"]["cimle"]["rounds"] == 3

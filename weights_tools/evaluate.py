@@ -435,8 +435,9 @@ def baseline_dir(category: str, root: Path = Path("runs")) -> Path:
     return root / category / "baselines"
 
 
-def get_shape_ae(ds, category: str, train: bool, seconds: float) -> tuple[B.ShapeAE, dict] | None:
-    d = baseline_dir(category)
+def get_shape_ae(ds, category: str, train: bool, seconds: float, directory: Path | None = None
+                 ) -> tuple[B.ShapeAE, dict] | None:
+    d = directory or baseline_dir(category)
     if train:
         log(f"training the whole-shape AE baseline for {seconds:.0f} s")
         model, info = B.train_shape_ae(ds, seconds, log=log)
@@ -503,7 +504,7 @@ def check_targets(r: dict) -> list[str]:
         out.append(f"- COV >= {TARGET_COV:.0f} % for the best PSN: "
                    f"{'met' if b['cov_pct'] >= TARGET_COV else 'MISSED'} "
                    f"({best}: {b['cov_pct']:.0f} %)")
-        ae = syn.get("shape_ae", {}).get("jsd_e2")
+        ae = syn.get("imnet_baseline", {}).get("jsd_e2")
         out.append("- JSD below the whole-shape baseline's for the best PSN: " + (
             "not measured (no whole-shape baseline)" if ae is None else
             f"{'met' if b['jsd_e2'] < ae else 'MISSED'} ({best}: {b['jsd_e2']:.3f} vs {ae:.3f})"))
@@ -563,13 +564,13 @@ def render_section(category: str, r: dict) -> str:
               "| paper COV / MMD / JSD |", "|---|---|---|---|---|---|---|---|"]
         paper = PAPER_SYNTH.get(category, {})
         for k, v in syn.items():
-            p = paper.get(k) or (paper.get("IM-NET") if k == "shape_ae" else None)
-            tag = " (IM-NET)" if k == "shape_ae" and p else ""
+            p = paper.get(k) or (paper.get("IM-NET") if k == "imnet_baseline" else None)
+            tag = " (IM-NET)" if k == "imnet_baseline" and p else ""
             L.append(f"| {k} | {_f(v.get('cov_pct'), '.0f')} | {_f(v.get('mmd_e3'), '.3f')} | "
                      f"{_f(v.get('jsd_e2'), '.3f')} | {_f(v.get('nna_pct'), '.0f')} | "
                      f"{_f(v.get('novelty_mean_nn_e3'), '.3f')} | {_f(v.get('copy_pct'), '.0f')}"
                      f" | {' / '.join(map(str, p)) + tag if p else '-'} |")
-        ae = syn.get("shape_ae", {}).get("training")
+        ae = syn.get("imnet_baseline", {}).get("training")
         if ae:
             L += ["", f"Whole-shape baseline: 32^3 voxel AE trained {ae['epochs']} epochs "
                   f"({ae['seconds']:.0f} s, train IoU {ae['train_iou']:.2f}) with a Gaussian "
@@ -672,13 +673,14 @@ def run(args) -> dict:
         syn["training_set"] = score_synthesis(test_points(ds, train_pick), ctx)
         lap("synthesis_training_set", t0)
         t0 = time.perf_counter()
-        ae = get_shape_ae(ds, args.category, args.train_baselines, args.baseline_seconds)
+        ae = get_shape_ae(ds, args.category, args.train_baselines, args.baseline_seconds,
+                          Path(args.baseline_dir) if args.baseline_dir else None)
         if ae is not None:
             meshes, empty = B.sample_shape_meshes(ae[0], n, seed=0)
             gen = np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)])
-            syn["shape_ae"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
+            syn["imnet_baseline"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
                                "training": ae[1]}
-        lap("synthesis_shape_ae", t0)
+        lap("synthesis_imnet_baseline", t0)
         result["synthesis"] = syn
     if "placement" in sections:
         t0 = time.perf_counter()
@@ -687,6 +689,25 @@ def run(args) -> dict:
     timings["total"] = time.perf_counter() - t_start
     result["timings_s"] = timings
     return result
+
+
+def spec_view(r: dict) -> dict:
+    """The issue's JSON shape (paper scalings: ED/CD/EMD x 10^2, MMD x 10^3, JSD x 10^2, COV and
+    1-NNA in percent, novelty as mean nearest-training CD x 10^3); everything measured, with
+    thresholds and timings, stays under "details"."""
+    div, syn, pl = r.get("diversity", {}), r.get("synthesis", {}), r.get("placement")
+    out = {"category": r["category"],
+           "diversity": {k: {"ed": v.get("ed"), "cd": v.get("cd_e2"), "emd": v.get("emd_e2")}
+                         for k, v in div.items()},
+           "counts": {k: {c: v.get(c) for c in ("vd", "sd", "vq", "pq")} for k, v in div.items()},
+           "synthesis": {k: {"cov": v.get("cov_pct"), "mmd": v.get("mmd_e3"),
+                             "jsd": v.get("jsd_e2"), "nna": v.get("nna_pct"),
+                             "novelty": v.get("novelty_mean_nn_e3"),
+                             "copies_pct": v.get("copy_pct")} for k, v in syn.items()}}
+    if pl:
+        out["placement_failures"] = {k: v["shapes_misplaced"] for k, v in pl["heads"].items()}
+    out["details"] = r
+    return out
 
 
 def command_line(args) -> str:
@@ -719,6 +740,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--train-baselines", action="store_true",
                    help="train the whole-shape baseline (else the cached one is used)")
     p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS)
+    p.add_argument("--baseline-dir", help="where the trained whole-shape baseline is cached "
+                   "(default runs/<category>/baselines)")
     p.add_argument("--retrieval-pairs-per-shape", type=int, default=None)
     return p.parse_args(argv)
 
@@ -730,7 +753,7 @@ def main(argv: list[str]) -> int:
     except (engine_weights.WeightsError, FileNotFoundError) as exc:
         print(f"evaluate: {exc}", file=sys.stderr)
         return 2
-    text = json.dumps(result, indent=1, default=float)
+    text = json.dumps(spec_view(result), indent=1, default=float)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(text + "\n")
