@@ -100,6 +100,7 @@ class PartData:
     res64: int
     part_ptr: np.ndarray | None = None  # [S+1] parts of shape i: part_ptr[i]:part_ptr[i+1]
     shape_of: np.ndarray | None = None  # [P] shape index of each part
+    placed64: np.ndarray | None = None  # uint8 [P, 64^3/8] packed placed grids (placement IoU)
 
 
 def _grid_reader(ds, name: str):
@@ -122,7 +123,7 @@ def prepare_data(ds, chunk: int = 64) -> PartData:
     part32 = torch.empty(n_parts, 1, RES, RES, RES, dtype=torch.float16)
     placed32 = torch.empty_like(part32)
     others32 = torch.empty_like(part32)
-    part64 = []
+    part64, placed64 = [], []
     for a in range(0, n_parts, chunk):
         b = min(a + chunk, n_parts)
         g = read_part(a, b)
@@ -132,6 +133,7 @@ def prepare_data(ds, chunk: int = 64) -> PartData:
         a, b = int(part_ptr[si]), int(part_ptr[si + 1])
         g = read_placed(a, b)
         placed32[a:b] = prepare_volume(g, RES).half()
+        placed64.append(_packed(g, res))
         for j in range(b - a):
             others = np.zeros_like(g[0])
             for k in range(b - a):
@@ -148,7 +150,8 @@ def prepare_data(ds, chunk: int = 64) -> PartData:
                     torch.as_tensor(np.asarray(_get(ds, "parts", "translation"), np.float32)),
                     np.concatenate(part64), parts_of(split_shapes(ds, "train")),
                     parts_of(split_shapes(ds, "test")), res, part_ptr,
-                    np.repeat(np.arange(len(part_ptr) - 1), np.diff(part_ptr)))
+                    np.repeat(np.arange(len(part_ptr) - 1), np.diff(part_ptr)),
+                    np.concatenate(placed64))
 
 
 def assembly_volumes(data: PartData, idx: np.ndarray, rng: np.random.Generator,
@@ -218,34 +221,60 @@ def _batches(idx: np.ndarray, bs: int, seed: int, epoch: int) -> list[np.ndarray
 
 # ----------------------------------------------------------------------------- PCN stage
 @torch.no_grad()
-def evaluate_pcn(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, device,
-                 bs: int = 64) -> dict:
-    """Test metrics (fractions). Localisers see the decoded volume, as at suggestion time."""
+def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, device,
+                       bs: int = 32) -> dict:
+    """Placement metrics on test parts (fractions), each part placed given the rest of its shape.
+
+    As at suggestion time the heads see the PCN's reconstruction, and the placed-part IoU is
+    that reconstruction resampled by the predicted (s, t) against the ground-truth placed part,
+    at the dataset's 64^3 (``placed_iou``) and at the 32^3 conv resolution (``placed_iou_32``).
+    At 32^3 even the ground-truth part at its ground-truth placement scores only ~0.65 (thin
+    parts are 1-2 voxels), so 32^3 mostly measures resampling; ``placed_iou_ceiling`` (GT part,
+    GT placement, 64^3) and ``placed_iou_gt_placement`` (reconstruction, GT placement) say how
+    much of the gap is placement. ``geometry_only_*``: the paper's head, from the part alone.
+    """
     ae.eval()
     loc_aware.eval()
     loc_geo.eval()
-    ious, acc = [], {"": ([], [], []), "geometry_only_": ([], [], [])}
+    acc = {k: ([], [], [], []) for k in ("", "geometry_only_")}
+    pcn, ceiling, gt_place = [], [], []
+    r64 = data.res64
     for a in range(0, len(idx), bs):
         i = idx[a:a + bs]
         vol = data.part32[i].float().to(device)
-        placed_gt = binarize(data.placed32[i].float().to(device))
+        gt32 = binarize(data.placed32[i].float().to(device))
+        gt64 = torch.from_numpy(_unpack(data.placed64[i], r64)[:, None]).to(device)
         s, t = data.scale[i].to(device), data.translation[i].to(device)
         rec = torch.sigmoid(ae(vol)[0])
-        ious.append(iou(binarize(rec), binarize(vol)).cpu())
+        pcn.append(iou(binarize(rec), binarize(vol)).cpu())
         others = data.others32[i].float().to(device)
         y = ae.encode(others)
-        for key, (s_hat, t_hat) in (("", loc_aware(rec, y, others)),
-                                    ("geometry_only_", loc_geo(rec))):
-            placed = frames.place_volume(rec, s_hat, t_hat, RES)
+        preds = {"": loc_aware(rec, y, others), "geometry_only_": loc_geo(rec)}
+        for key, (s_hat, t_hat) in preds.items():
             acc[key][0].append(torch.linalg.vector_norm(t_hat - t, dim=1).cpu())
             acc[key][1].append(((s_hat - s).abs() / s).cpu())
-            acc[key][2].append(iou(binarize(placed), placed_gt).cpu())
-    out = {"pcn_iou": float(torch.cat(ious).mean()), "n_test_parts": int(len(idx))}
-    for key, (te, se, pi) in acc.items():
+            acc[key][2].append(iou(binarize(frames.place_volume(rec, s_hat, t_hat, r64)),
+                                   gt64).cpu())
+            acc[key][3].append(iou(binarize(frames.place_volume(rec, s_hat, t_hat, RES)),
+                                   gt32).cpu())
+        part64 = torch.from_numpy(_unpack(data.part64[i], r64)[:, None]).float().to(device)
+        ceiling.append(iou(binarize(frames.place_volume(part64, s, t, r64)), gt64).cpu())
+        gt_place.append(iou(binarize(frames.place_volume(rec, s, t, r64)), gt64).cpu())
+    out = {"pcn_iou": float(torch.cat(pcn).mean()), "n_test_parts": int(len(idx)),
+           "placed_iou_ceiling": float(torch.cat(ceiling).mean()),
+           "placed_iou_gt_placement": float(torch.cat(gt_place).mean())}
+    for key, (te, se, pi, pi32) in acc.items():
         out[f"{key}placement_translation_error"] = float(torch.cat(te).mean())
         out[f"{key}placement_scale_error"] = float(torch.cat(se).median())
         out[f"{key}placed_iou"] = float(torch.cat(pi).mean())
+        out[f"{key}placed_iou_32"] = float(torch.cat(pi32).mean())
     return out
+
+
+def evaluate_pcn(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, device,
+                 bs: int = 32) -> dict:
+    """Test metrics of the PCN stage: reconstruction IoU and both heads' placement."""
+    return evaluate_placement(ae, loc_aware, loc_geo, data, idx, device, bs)
 
 
 def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: int = 0,

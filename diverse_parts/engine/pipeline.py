@@ -23,6 +23,7 @@ import torch
 
 from . import frames
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
+from .contact import ContactField, snap_shift
 from .extract import extract_part_mesh
 from .meshing import MeshingError
 from .models.pcn import prepare_volume
@@ -356,6 +357,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     passing = stats.kept
     stats.kept = stats.fallback = 0
     lap("place", 0.3)
+    contact = ContactField.of(cond.grid) if filters.snap_voxels > 0 else None
     suggestions = []
     for rank, i in enumerate(ranking):
         if len(suggestions) == n:
@@ -370,11 +372,17 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         else:
             stats.fallback += 1
         si, ti = float(s[i]), t[i].double().numpy()
+        shift = np.zeros(3)
+        if contact is not None:
+            shift = snap_shift(contact, verts * si + ti, faces, filters.snap_voxels,
+                               filters.snap_overlap)
+            ti = ti + shift
         suggestions.append(Suggestion(
             verts=to_world(verts, si, ti, cond.frame), faces=faces,                   # 9
             label=models.labels[int(labels[i])], label_prob=float(label_prob[i]),
             latent=z[i].numpy().copy(), scale=si, translation=ti,
-            scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i])}))
+            scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i]),
+                    "snap": float(np.linalg.norm(shift))}))
         lap("decode_mesh", 0.3 + 0.7 * len(suggestions) / n)
     if not suggestions:
         raise AssemblyError(f"the {model} model produced no usable part for this assembly "

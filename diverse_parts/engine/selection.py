@@ -19,6 +19,10 @@ class FilterConfig:
     min_latent_distance: float = 0.05  # per-dimension RMS distance below which two are duplicates
     # The voxel decoder is soft on thin parts (legs, slats): count a cell from this probability.
     occupancy: float = 0.3
+    # Contact snap (engine/contact.py): a meshed part within this many 64^3 voxels of the
+    # assembly is moved onto it, if it then overlaps by at most snap_overlap. 0 disables.
+    snap_voxels: float = 4.0
+    snap_overlap: float = 0.10
 
 
 @dataclass

@@ -1,0 +1,64 @@
+"""Contact snap (engine/contact.py) on hand-made boxes, and in a real suggestion round."""
+import numpy as np
+
+from diverse_parts.engine.contact import ContactField, _grid, gap_and_overlap, snap_shift
+from tests.meshes import cube
+
+R = 64
+
+
+def box(lo, hi):
+    v, f = cube(size=1.0)
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    return (v + 0.5) * (hi - lo) + lo, f
+
+
+SEAT = box((-0.3, -0.3, -0.05), (0.3, 0.3, 0.05))
+
+
+def field():
+    return ContactField.of(_grid(*SEAT, R))
+
+
+def test_a_part_floating_three_voxels_above_comes_down_to_touch():
+    v, f = box((-0.3, 0.2, 0.05 + 3 / R), (0.3, 0.28, 0.45))
+    fl = field()
+    gap, _ = gap_and_overlap(fl, _grid(v, f, R))
+    assert gap > 2
+    shift = snap_shift(fl, v, f, max_gap=4, max_overlap=0.1)
+    assert shift[2] < 0 and abs(shift[0]) < 1e-9 and abs(shift[1]) < 1e-9
+    gap2, ov = gap_and_overlap(fl, _grid(v + shift, f, R))
+    assert gap2 <= 1 and ov <= 0.1
+
+
+def test_touching_far_or_overlapping_parts_stay():
+    fl = field()
+    touching = box((-0.3, 0.2, 0.05), (0.3, 0.28, 0.45))
+    far = box((-0.3, 0.2, 0.2), (0.3, 0.28, 0.45))        # ~10 voxels above
+    inside = box((-0.2, -0.2, -0.04), (0.2, 0.2, 0.3))    # already deep in the seat
+    for v, f in (touching, far, inside):
+        assert not snap_shift(fl, v, f, max_gap=4, max_overlap=0.1).any()
+    # an empty assembly snaps nothing
+    empty = ContactField.of(np.zeros((R,) * 3, bool))
+    assert not snap_shift(empty, *far, max_gap=4, max_overlap=0.1).any()
+
+
+def test_suggestions_snap_onto_the_seat_and_can_be_told_not_to():
+    from diverse_parts.engine.assembly import Assembly, PartMesh
+    from diverse_parts.engine.selection import FilterConfig
+    from diverse_parts.engine.session import Session
+
+    v, f = cube(size=1.0)
+    seat = PartMesh(v * (0.45, 0.42, 0.07) + (0.0, 0.0, -0.02), f, name="seat")
+    on, off = Session("chair"), Session("chair", filters=FilterConfig(snap_voxels=0))
+    moved_any = False
+    for seed in (0, 1, 2):
+        a = on.suggest(Assembly([seat]), n=4, model="cimle", seed=seed)
+        b = off.suggest(Assembly([seat]), n=4, model="cimle", seed=seed)
+        assert all(s.scores["snap"] == 0 for s in b.suggestions)
+        for x, y in zip(a.suggestions, b.suggestions):
+            assert np.array_equal(x.latent, y.latent)  # the snap moves, never reselects
+            moved = np.linalg.norm(x.translation - y.translation)
+            assert abs(moved - x.scores["snap"]) < 1e-9 and moved <= 4 / R * np.sqrt(3) + 1e-9
+            moved_any |= moved > 0
+    assert moved_any
