@@ -99,16 +99,79 @@ def test_retrieval_synthesis_and_training_set_scores(ds):
     assert same["cov_pct"] == 100 and same["mmd_e3"] == pytest.approx(0, abs=1e-9)
 
 
-def test_shape_ae_baseline_roundtrip(ds, tmp_path):
-    cfg = B.ShapeAEConfig(channels=(4, 8, 16, 16), latent_dim=8)
-    model, info = B.train_shape_ae(ds, seconds=0.5, cfg=cfg, log=lambda m: None)
-    assert info["epochs"] >= 1
-    B.save_baseline(tmp_path, "shape_ae", model, cfg, info)
+SMALL_AE = B.ShapeAEConfig(channels=(4, 8, 16, 16), latent_dim=8, noise_dim=16, gan_hidden=64)
+
+
+@pytest.fixture(scope="module")
+def shape_ae(ds):
+    return B.train_shape_ae(ds, seconds=1.5, cfg=SMALL_AE, log=lambda m: None)
+
+
+def test_shape_ae_baseline_roundtrip(ds, shape_ae, tmp_path):
+    model, info = shape_ae
+    assert info["epochs"] >= 1 and info["gan_steps"] >= 1
+    assert info["gan_critic_steps"] == info["gan_n_critic"] * info["gan_steps"]
+    assert info["ae_seconds"] > 0 and info["gan_seconds"] > 0
+    assert "WGAN-GP" in info["latent_model"] and "gaussian" not in info["latent_model"].lower()
+    assert not any(k.startswith("latent_") for k in model.state_dict())   # no Gaussian left
+    B.save_baseline(tmp_path, "shape_ae", model, SMALL_AE, info)
     loaded, extra = B.load_shape_ae(tmp_path)
+    assert extra["gan_steps"] == info["gan_steps"]
     for k, v in model.state_dict().items():
         assert torch.equal(v, loaded.state_dict()[k])
+    assert any(k.startswith("gan.generator.") for k in loaded.state_dict())
+    z = model.sample(5, torch.Generator().manual_seed(7))
+    assert torch.equal(z, loaded.sample(5, torch.Generator().manual_seed(7)))
+    assert torch.equal(z, model.sample(5, torch.Generator().manual_seed(7)))
+    assert not torch.equal(z, loaded.sample(5, torch.Generator().manual_seed(8)))
     meshes, empty = B.sample_shape_meshes(loaded, 2, seed=0, max_tries=1)
-    assert len(meshes) + empty >= 2
+    again, _ = B.sample_shape_meshes(model, 2, seed=0, max_tries=1)
+    assert len(meshes) >= 1 and len(meshes) + empty == 2
+    assert all(len(v) and len(f) for v, f in meshes)
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(meshes, again))
+
+
+def test_shape_ae_rejects_a_gaussian_era_cache(shape_ae, tmp_path):
+    """A cache written before the latent GAN (Gaussian buffers, no gan.*) is a WeightsError,
+    which evaluate turns into "baseline skipped", not a crash."""
+    from safetensors.torch import save_file
+
+    from diverse_parts.engine.weights import WeightsError, sha256_file
+
+    model, info = shape_ae
+    B.save_baseline(tmp_path, "shape_ae", model, SMALL_AE, info)
+    old = {k: v for k, v in model.state_dict().items() if not k.startswith("gan.")}
+    st = tmp_path / "shape_ae.safetensors"
+    save_file(old | {"latent_mean": torch.zeros(8), "latent_chol": torch.eye(8)}, str(st))
+    rec = json.loads((tmp_path / "shape_ae.json").read_text())
+    (tmp_path / "shape_ae.json").write_text(json.dumps(rec | {"sha256": sha256_file(st)}))
+    with pytest.raises(WeightsError, match="retrain"):
+        B.load_shape_ae(tmp_path)
+
+
+def latent_chamfer(gan, z, n=256, seed=5):
+    """Both-ways mean nearest-neighbour distance between ``n`` generated latents and ``z``, in
+    the GAN's normalised latent space."""
+    d = torch.cdist(gan.normalise(gan.sample(n, torch.Generator().manual_seed(seed))),
+                    gan.normalise(z))
+    return float(d.min(1).values.mean() + d.min(0).values.mean())
+
+
+def test_latent_gan_moves_toward_training_latents(ds, shape_ae):
+    model, _ = shape_ae
+    with torch.no_grad():
+        z = model.encode(B.shape_volumes(ds, ds.train_shapes, SMALL_AE.res))
+    torch.manual_seed(0)
+    gan = B.LatentGAN(SMALL_AE.latent_dim, SMALL_AE.noise_dim, SMALL_AE.gan_hidden)
+    gan.set_range(z)
+    before = latent_chamfer(gan, z)
+    info = B.train_latent_gan(gan, z, seconds=60, seed=0, max_steps=100, log=lambda m: None)
+    after = latent_chamfer(gan, z)
+    assert info["gan_steps"] == 100 and info["gan_critic_steps"] == 500
+    assert after < 0.8 * before, (before, after)
+    assert info["gan_critic_loss_last"] < info["gan_critic_loss_first"] - 1.0
+    g = gan.sample(1000, torch.Generator().manual_seed(0))    # tanh keeps it in the range
+    assert ((g - gan.center).abs() <= gan.halfwidth + 1e-5).all()
 
 
 def test_report_replaces_only_its_section(tmp_path):

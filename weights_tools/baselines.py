@@ -6,9 +6,11 @@
     (Euclidean in y) are returned, each placed at its ground-truth placement (its mesh is
     already in the shape frame). Synthesis retrieves iteratively.
 (b) ``ShapeAE``: an IM-NET-style whole-shape baseline at 32^3: a small voxel autoencoder on
-    whole shapes (union of the placed part grids, 2x2x2-pooled) with a GAUSSIAN in latent space
-    (mean and full covariance of the training latents) instead of IM-NET's latent GAN, because
-    the CPU budget is minutes. Samples are decoded and meshed by marching cubes.
+    whole shapes (union of the placed part grids, 2x2x2-pooled; a conv decoder, not IM-NET's
+    implicit decoder) plus a latent GAN (``LatentGAN``, as IM-NET / Achlioptas et al.'s l-GAN):
+    MLP generator and critic trained with WGAN-GP on the frozen AE's training-set latents, after
+    the AE, within the same wall-clock budget. Samples are generated latents, decoded and meshed
+    by marching cubes.
 (c) The training set itself is a reference row (no code here: evaluate samples training shapes).
 
 Baseline weights are cached under ``runs/<category>/baselines/`` as safetensors + a JSON record
@@ -98,13 +100,15 @@ class Retrieval:
         return parts
 
 
-# ---- (b) whole-shape voxel autoencoder + latent Gaussian ------------------------------------
+# ---- (b) whole-shape voxel autoencoder + latent GAN -----------------------------------------
 
 @dataclass
 class ShapeAEConfig:
     res: int = 32
     channels: tuple = (16, 32, 64, 128)
     latent_dim: int = 64
+    noise_dim: int = 64          # latent GAN: generator input
+    gan_hidden: int = 256        # latent GAN: width of the generator's and critic's 2 hidden layers
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -118,8 +122,104 @@ class ShapeAEConfig:
         return cls(**d)
 
 
+class LatentGAN(nn.Module):
+    """l-GAN on AE latents. Generator: noise -> hidden -> hidden -> latent, tanh, then mapped to
+    the training latents' per-dimension range (``center +- halfwidth``, the observed min..max
+    widened by 10 %); critic: latent (normalised to that range) -> hidden -> hidden -> 1.
+    No batch norm or dropout, so sampling is a pure function of the noise."""
+
+    def __init__(self, latent_dim: int, noise_dim: int = 64, hidden: int = 256):
+        super().__init__()
+        self.noise_dim = noise_dim
+        self.generator = nn.Sequential(
+            nn.Linear(noise_dim, hidden), nn.LeakyReLU(0.2),
+            nn.Linear(hidden, hidden), nn.LeakyReLU(0.2),
+            nn.Linear(hidden, latent_dim), nn.Tanh())
+        self.critic = nn.Sequential(
+            nn.Linear(latent_dim, hidden), nn.LeakyReLU(0.2),
+            nn.Linear(hidden, hidden), nn.LeakyReLU(0.2),
+            nn.Linear(hidden, 1))
+        self.register_buffer("center", torch.zeros(latent_dim))
+        self.register_buffer("halfwidth", torch.ones(latent_dim))
+
+    @torch.no_grad()
+    def set_range(self, z: torch.Tensor, margin: float = 1.1) -> None:
+        lo, hi = z.min(0).values, z.max(0).values
+        self.center.copy_((lo + hi) / 2)
+        self.halfwidth.copy_(((hi - lo) / 2 * margin).clamp(min=1e-3))
+
+    def normalise(self, z: torch.Tensor) -> torch.Tensor:
+        return (z - self.center) / self.halfwidth
+
+    def generate(self, noise: torch.Tensor) -> torch.Tensor:
+        """Generated latents in the normalised space (each dimension in (-1, 1))."""
+        return self.generator(noise)
+
+    @torch.no_grad()
+    def sample(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        noise = torch.randn(n, self.noise_dim, generator=generator)
+        return self.center + self.halfwidth * self.generate(noise)
+
+
+def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int = 0,
+                     batch: int = 64, lr: float = 5e-4, n_critic: int = 5, gp_weight: float = 10.0,
+                     max_steps: int | None = None, log=print) -> dict:
+    """WGAN-GP (Gulrajani et al.) on the latents ``z`` (fixed: the AE is frozen) for a wall-clock
+    budget, and at most ``max_steps`` generator steps if given; at least one generator step.
+    Real batches are drawn with replacement, so a dataset smaller than ``batch`` is fine. Sets
+    ``gan``'s range from ``z`` first."""
+    gan.set_range(z)
+    real_all = gan.normalise(z.detach())
+    gen = torch.Generator().manual_seed(seed + 1)
+    opt_g = torch.optim.Adam(gan.generator.parameters(), lr=lr, betas=(0.5, 0.9))
+    opt_c = torch.optim.Adam(gan.critic.parameters(), lr=lr, betas=(0.5, 0.9))
+    gan.train()
+
+    def critic_loss():
+        real = real_all[torch.randint(len(real_all), (batch,), generator=gen)]
+        with torch.no_grad():
+            fake = gan.generate(torch.randn(batch, gan.noise_dim, generator=gen))
+        a = torch.rand(batch, 1, generator=gen)
+        mix = (a * real + (1 - a) * fake).requires_grad_(True)
+        grad, = torch.autograd.grad(gan.critic(mix).sum(), mix, create_graph=True)
+        w = gan.critic(real).mean() - gan.critic(fake).mean()
+        return -w + gp_weight * ((grad.norm(dim=1) - 1) ** 2).mean(), w
+
+    t0, steps, critic_steps = time.perf_counter(), 0, 0
+    first = last = w_est = float("nan")
+    while steps == 0 or (time.perf_counter() - t0 < seconds
+                         and (max_steps is None or steps < max_steps)):
+        for _ in range(n_critic):
+            lc, w = critic_loss()
+            opt_c.zero_grad()
+            lc.backward()
+            opt_c.step()
+            critic_steps += 1
+            last, w_est = float(lc.detach()), float(w.detach())
+            if critic_steps == 1:
+                first = last
+        for p in gan.critic.parameters():
+            p.requires_grad_(False)
+        lg = -gan.critic(gan.generate(torch.randn(batch, gan.noise_dim, generator=gen))).mean()
+        opt_g.zero_grad()
+        lg.backward()
+        opt_g.step()
+        for p in gan.critic.parameters():
+            p.requires_grad_(True)
+        steps += 1
+        if steps % 500 == 0:
+            log(f"latent GAN step {steps}: critic loss {last:.4f}, W estimate {w_est:.4f} "
+                f"({time.perf_counter() - t0:.0f} s)")
+    gan.eval()
+    return {"gan_lr": lr, "gan_batch": batch, "gan_n_critic": n_critic, "gan_gp_weight": gp_weight,
+            "gan_steps": steps, "gan_critic_steps": critic_steps,
+            "gan_seconds": time.perf_counter() - t0, "gan_critic_loss_first": first,
+            "gan_critic_loss_last": last, "gan_wasserstein_estimate": w_est}
+
+
 class ShapeAE(nn.Module):
-    """32^3 -> 2^3 conv encoder (k4 s2), FC latent; mirrored decoder; latent Gaussian buffers."""
+    """32^3 -> 2^3 conv encoder (k4 s2), FC latent; mirrored decoder; ``gan``: the latent GAN
+    that ``sample`` draws latents from."""
 
     def __init__(self, cfg: ShapeAEConfig | None = None):
         super().__init__()
@@ -140,8 +240,7 @@ class ShapeAE(nn.Module):
             if i < n - 1:
                 dec.append(nn.LeakyReLU(0.2))
         self.decoder = nn.Sequential(*dec)
-        self.register_buffer("latent_mean", torch.zeros(cfg.latent_dim))
-        self.register_buffer("latent_chol", torch.eye(cfg.latent_dim))
+        self.gan = LatentGAN(cfg.latent_dim, cfg.noise_dim, cfg.gan_hidden)
 
     def encode(self, vol: torch.Tensor) -> torch.Tensor:
         return self.encoder(vol)
@@ -151,15 +250,9 @@ class ShapeAE(nn.Module):
         return self.decoder(self.dec_fc(z).view(-1, c, self.bottom, self.bottom, self.bottom))
 
     @torch.no_grad()
-    def fit_gaussian(self, z: torch.Tensor) -> None:
-        self.latent_mean.copy_(z.mean(0))
-        cov = torch.cov(z.T) + 1e-4 * torch.eye(z.shape[1])  # ridge: fewer shapes than dims ok
-        self.latent_chol.copy_(torch.linalg.cholesky(cov))
-
-    @torch.no_grad()
     def sample(self, n: int, generator: torch.Generator) -> torch.Tensor:
-        eps = torch.randn(n, self.cfg.latent_dim, generator=generator)
-        return self.latent_mean + eps @ self.latent_chol.T
+        """``n`` latents from the latent GAN (deterministic for a seeded ``generator``)."""
+        return self.gan.sample(n, generator)
 
 
 def shape_volumes(dataset, shapes: np.ndarray, res: int = 32) -> torch.Tensor:
@@ -172,15 +265,20 @@ def shape_volumes(dataset, shapes: np.ndarray, res: int = 32) -> torch.Tensor:
 
 
 def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: float = 1e-3,
-                   cfg: ShapeAEConfig | None = None, log=print) -> tuple[ShapeAE, dict]:
-    """Train for a wall-clock budget (whole epochs), then fit the latent Gaussian."""
+                   cfg: ShapeAEConfig | None = None, gan_fraction: float = 0.3, log=print
+                   ) -> tuple[ShapeAE, dict]:
+    """Train the AE for ``(1 - gan_fraction) * seconds`` (whole epochs, at least one), then the
+    latent GAN on the frozen AE's training latents for ``gan_fraction * seconds`` (at least one
+    generator step)."""
     torch.manual_seed(seed)
     model = ShapeAE(cfg)
     vols = shape_volumes(dataset, dataset.train_shapes, model.cfg.res)
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    ae_params = [p for n, p in model.named_parameters() if not n.startswith("gan.")]
+    opt = torch.optim.Adam(ae_params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
-    t0, epochs, loss = time.perf_counter(), 0, float("nan")
-    while time.perf_counter() - t0 < seconds:
+    t_all = t0 = time.perf_counter()
+    epochs, loss = 0, float("nan")
+    while epochs == 0 or time.perf_counter() - t0 < (1 - gan_fraction) * seconds:
         perm = torch.randperm(len(vols), generator=gen)
         total = 0.0
         for i in range(0, len(vols), batch):
@@ -200,10 +298,24 @@ def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: 
         recon = torch.sigmoid(model.decode(z[:128])) >= 0.5
         tgt = vols[:128] >= 0.5
         iou = ((recon & tgt).flatten(1).sum(1) / (recon | tgt).flatten(1).sum(1).clamp(min=1))
-    model.fit_gaussian(z)
-    info = {"epochs": epochs, "seconds": time.perf_counter() - t0, "train_bce": loss,
-            "train_iou": float(iou.mean()), "shapes": int(len(vols)), "seed": seed,
-            "latent_model": "gaussian (full covariance) over training latents"}
+    ae_seconds = time.perf_counter() - t0
+    for p in ae_params:
+        p.requires_grad_(False)
+    gan_info = train_latent_gan(model.gan, z, gan_fraction * seconds, seed=seed, log=log)
+    for p in ae_params:
+        p.requires_grad_(True)
+    model.eval()
+    c, g = model.cfg, gan_info
+    latent_model = (
+        f"latent GAN (WGAN-GP, {g['gan_n_critic']} critic steps per generator step, gradient "
+        f"penalty {g['gan_gp_weight']:g}, Adam {g['gan_lr']:g}) on the frozen AE's training "
+        f"latents: MLP generator {c.noise_dim}-d noise -> {c.gan_hidden} -> {c.gan_hidden} -> "
+        f"{c.latent_dim} (tanh, scaled to the latents' per-dim range), MLP critic "
+        f"{c.latent_dim} -> {c.gan_hidden} -> {c.gan_hidden} -> 1")
+    info = {"epochs": epochs, "ae_seconds": ae_seconds, **gan_info,
+            "seconds": time.perf_counter() - t_all, "gan_fraction": gan_fraction,
+            "train_bce": loss, "train_iou": float(iou.mean()), "shapes": int(len(vols)),
+            "seed": seed, "latent_model": latent_model}
     return model, info
 
 
@@ -227,7 +339,11 @@ def load_shape_ae(directory: Path, name: str = "shape_ae") -> tuple[ShapeAE, dic
     if sha256_file(st) != rec.get("sha256"):
         raise WeightsError(f"{st}: sha256 mismatch")
     model = ShapeAE(ShapeAEConfig.from_dict(rec["config"]))
-    model.load_state_dict(load_file(str(st)))
+    try:
+        model.load_state_dict(load_file(str(st)))
+    except RuntimeError as exc:   # e.g. a cache from before the latent GAN (Gaussian buffers)
+        raise WeightsError(f"{st}: does not match ShapeAE (retrain with --train-baselines): "
+                           f"{exc}") from exc
     return model.eval(), rec.get("extra", {})
 
 

@@ -572,9 +572,13 @@ def render_section(category: str, r: dict) -> str:
                      f" | {' / '.join(map(str, p)) + tag if p else '-'} |")
         ae = syn.get("imnet_baseline", {}).get("training")
         if ae:
+            latent = ("then an IM-NET-style latent GAN (WGAN-GP; MLP generator and critic) "
+                      f"on its frozen training latents, {ae['gan_steps']} generator steps "
+                      f"({ae['gan_seconds']:.0f} s)" if "gan_steps" in ae else
+                      "with a Gaussian latent model (not IM-NET's latent GAN)")
             L += ["", f"Whole-shape baseline: 32^3 voxel AE trained {ae['epochs']} epochs "
-                  f"({ae['seconds']:.0f} s, train IoU {ae['train_iou']:.2f}) with a Gaussian "
-                  "latent model (not IM-NET's latent GAN); retrieval: nearest training "
+                  f"({ae.get('ae_seconds', ae['seconds']):.0f} s, train IoU "
+                  f"{ae['train_iou']:.2f}), {latent}; retrieval: nearest training "
                   "assembly context in the encoder's y, its part at its true placement."]
     pl = r.get("placement")
     if pl:
