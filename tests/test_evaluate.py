@@ -213,7 +213,8 @@ def test_cli_on_three_shapes(tmp_path):
     assert rc == 0
     r = json.loads(out.read_text())
     assert r["category"] == "chair"
-    assert set(r["diversity"]) == {"cimle", "cgan", "retrieval"}
+    assert set(r["diversity"]) == {"cimle", "cgan", "retrieval", "test_parts"}
+    assert r["counts"]["test_parts"]["pq"] >= 2  # real box-free chairs: parts touch the seat
     assert all(set(v) == {"ed", "cd", "emd"} and v["cd"] > 0 for v in r["diversity"].values())
     assert all(set(v) == {"vd", "sd", "vq", "pq"} for v in r["counts"].values())
     assert all(0 <= c <= 4 for v in r["counts"].values() for c in v.values())

@@ -20,8 +20,9 @@ Sections (``--quick``: 10 instead of 100 items everywhere):
    reconstruction of its own normalised grid, geometry-only head vs assembly-aware head (whose
    context is the union of the shape's other ground-truth parts).
 
-Baselines (``weights_tools.baselines``): part retrieval, a whole-shape voxel AE + latent
-Gaussian (IM-NET stand-in), and the training set itself.
+Baselines (``weights_tools.baselines``): part retrieval, a whole-shape voxel AE + latent GAN
+(IM-NET style, ``imnet_baseline``), and the training set itself; ``test_parts`` (the other parts
+of each test shape at their true placement) calibrates the suggestion counts.
 """
 from __future__ import annotations
 
@@ -296,6 +297,28 @@ def retrieval_rounds(retr: B.Retrieval, ds, shapes: np.ndarray, bank: PartBank) 
     return rounds
 
 
+def ground_truth_rounds(ds, shapes: np.ndarray, bank: PartBank) -> list[dict]:
+    """Reference row: the other parts of each test shape at their true placement, scored like
+    suggestions, counts rescaled to "out of 4" (a shape has 2-3 other parts). It calibrates the
+    per-part stand-ins: real parts do not always touch the initial part (a guitar head attaches
+    to the neck) nor stay under the overlap limit (wings pass through the fuselage)."""
+    rounds = []
+    for rank, sh in enumerate(shapes):
+        p = initial_part(ds, int(sh))
+        others = [int(q) for q in ds.parts_of_shape(int(sh)) if int(q) != p][:N_SUGGESTIONS]
+        sugg = []
+        for q in others:
+            v, f = ds.part_mesh(q)
+            sugg.append(Placed(np.asarray(v, np.float64), f, ds.label_name(q),
+                               float(ds.scale[q]), np.asarray(ds.translation[q], np.float64)))
+        r = score_round(sugg, ds.placed_grids(p), bank, rank)
+        for key in ("vd", "vq", "pq"):  # per-part counts; SD (distinct labels) stays as is
+            if key in r:
+                r[key] = r[key] * N_SUGGESTIONS / len(sugg)
+        rounds.append(r)
+    return rounds
+
+
 # ---- 3. shape synthesis -----------------------------------------------------------------------
 
 def synth_psn(session, ds, shapes: np.ndarray, psn: str) -> tuple[np.ndarray, int]:
@@ -544,6 +567,9 @@ def render_section(category: str, r: dict) -> str:
                   f"{k} {v:.3g}" for k, v in th.get("vq_cd", {}).items()) + ").",
               f"- PQ: the placed part touches the initial part (1 voxel at 64^3), overlaps it "
               f"by <= {MAX_OVERLAP:.0%} of its volume and stays in [-0.5, 0.5]^3 (+1 voxel).",
+              "- Reference rows: `retrieval` (baseline) and `test_parts`: the other parts of the "
+              "same test shape at their true placement (VD/VQ/PQ rescaled to out of 4), which "
+              "shows what real data scores under the same rules.",
               "", "| method | VD | SD | VQ | PQ | paper VD / SD / VQ / PQ (human) |",
               "|---|---|---|---|---|---|"]
         for k, v in div.items():
@@ -656,6 +682,10 @@ def run(args) -> dict:
         div["retrieval"] = summarise_rounds(retrieval_rounds(retr, ds, test_shapes, bank),
                                             N_SUGGESTIONS)
         lap("diversity_retrieval", t0)
+        t0 = time.perf_counter()
+        div["test_parts"] = summarise_rounds(ground_truth_rounds(ds, test_shapes, bank),
+                                             N_SUGGESTIONS)
+        lap("diversity_test_parts", t0)
         result["diversity"] = div
     if "synthesis" in sections:
         t0 = time.perf_counter()
