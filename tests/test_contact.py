@@ -25,7 +25,8 @@ def test_a_part_floating_three_voxels_above_comes_down_to_touch():
     fl = field()
     gap, _ = gap_and_overlap(fl, _grid(v, f, R))
     assert gap > 2
-    shift = snap_shift(fl, v, f, max_gap=4, max_overlap=0.1)
+    shift, gap_after = snap_shift(fl, v, f, max_gap=4, max_overlap=0.1)
+    assert gap_after <= 1
     assert shift[2] < 0 and abs(shift[0]) < 1e-9 and abs(shift[1]) < 1e-9
     gap2, ov = gap_and_overlap(fl, _grid(v + shift, f, R))
     assert gap2 <= 1 and ov <= 0.1
@@ -37,10 +38,10 @@ def test_touching_far_or_overlapping_parts_stay():
     far = box((-0.3, 0.2, 0.2), (0.3, 0.28, 0.45))        # ~10 voxels above
     inside = box((-0.2, -0.2, -0.04), (0.2, 0.2, 0.3))    # already deep in the seat
     for v, f in (touching, far, inside):
-        assert not snap_shift(fl, v, f, max_gap=4, max_overlap=0.1).any()
+        assert not snap_shift(fl, v, f, max_gap=4, max_overlap=0.1)[0].any()
     # an empty assembly snaps nothing
     empty = ContactField.of(np.zeros((R,) * 3, bool))
-    assert not snap_shift(empty, *far, max_gap=4, max_overlap=0.1).any()
+    assert not snap_shift(empty, *far, max_gap=4, max_overlap=0.1)[0].any()
 
 
 def test_suggestions_snap_onto_the_seat_and_can_be_told_not_to():
@@ -56,9 +57,16 @@ def test_suggestions_snap_onto_the_seat_and_can_be_told_not_to():
         a = on.suggest(Assembly([seat]), n=4, model="cimle", seed=seed)
         b = off.suggest(Assembly([seat]), n=4, model="cimle", seed=seed)
         assert all(s.scores["snap"] == 0 for s in b.suggestions)
-        for x, y in zip(a.suggestions, b.suggestions):
-            assert np.array_equal(x.latent, y.latent)  # the snap moves, never reselects
-            moved = np.linalg.norm(x.translation - y.translation)
-            assert abs(moved - x.scores["snap"]) < 1e-9 and moved <= 4 / R * np.sqrt(3) + 1e-9
-            moved_any |= moved > 0
+        plain = {y.latent.tobytes(): y for y in b.suggestions}
+        for x in a.suggestions:
+            y = plain.get(x.latent.tobytes())
+            if y is not None:  # the same candidate, only moved by the snap
+                moved = np.linalg.norm(x.translation - y.translation)
+                assert abs(moved - x.scores["snap"]) < 1e-9
+                assert moved <= 4 / R * np.sqrt(3) + 1e-9
+                moved_any |= moved > 0
+        # detached parts are held back behind every touching one
+        gaps = [x.scores["gap_voxels"] for x in a.suggestions]
+        detached = [g > 1 for g in gaps]
+        assert detached == sorted(detached), gaps
     assert moved_any

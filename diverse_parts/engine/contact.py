@@ -53,15 +53,16 @@ def gap_and_overlap(field: ContactField, part: np.ndarray) -> tuple[float, float
 
 
 def snap_shift(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: float,
-               max_overlap: float) -> np.ndarray:
-    """Translation (shape frame, [3]) that brings the part at ``verts`` (shape frame) into
-    contact with the assembly; zeros when it already touches, is too far, or cannot touch
-    without overlapping more than ``max_overlap``."""
+               max_overlap: float) -> tuple[np.ndarray, float]:
+    """``(shift, gap)``: the translation (shape frame, [3]) that brings the part at ``verts``
+    (shape frame) into contact with the assembly — zeros when it already touches, is too far,
+    or cannot touch without overlapping more than ``max_overlap`` — and the part's voxel gap to
+    the assembly after it (<= 1: touching; inf: empty part or assembly)."""
     res = field.grid.shape[0]
     part = _grid(verts, faces, res)
     gap, _ = gap_and_overlap(field, part)
     if not np.isfinite(gap) or gap <= 1.0 or gap > max_gap:
-        return np.zeros(3)
+        return np.zeros(3), gap
     cells = np.argwhere(part)
     k = int(np.argmin(field.distance[part]))
     p = cells[k]
@@ -72,5 +73,5 @@ def snap_shift(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_ga
         moved = _grid(verts + shift, faces, res)
         g2, ov = gap_and_overlap(field, moved)
         if g2 <= 1.0 and ov <= max_overlap:
-            return shift
-    return np.zeros(3)
+            return shift, g2
+    return np.zeros(3), gap

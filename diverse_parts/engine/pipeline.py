@@ -329,7 +329,9 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         progress(fraction, stage)
 
     gen = torch.Generator().manual_seed(int(seed))
-    m = max(n * oversample, n + 8)
+    # Candidates are cheap until meshed (one batched 32^3 decode): a small n still gets enough
+    # to find parts that touch the assembly.
+    m = max(n * oversample, n + 24)
     z = sample_candidates(models, model, cond.y, m, gen)                              # 4
     lap("sample", 0.2)
     asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
@@ -358,7 +360,10 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     stats.kept = stats.fallback = 0
     lap("place", 0.3)
     contact = ContactField.of(cond.grid) if filters.snap_voxels > 0 else None
-    suggestions = []
+    suggestions: list[Suggestion] = []
+    # Meshes of candidates that touched at 32^3 but whose decoded part stays detached after the
+    # snap: handed back only if too few others mesh (at most n of them, bounding extra decodes).
+    held: list[Suggestion] = []
     for rank, i in enumerate(ranking):
         if len(suggestions) == n:
             break
@@ -367,23 +372,31 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         except MeshingError:
             stats.empty += 1
             continue
-        if rank < passing:
-            stats.kept += 1
-        else:
-            stats.fallback += 1
         si, ti = float(s[i]), t[i].double().numpy()
-        shift = np.zeros(3)
+        shift, gap = np.zeros(3), 0.0
         if contact is not None:
-            shift = snap_shift(contact, verts * si + ti, faces, filters.snap_voxels,
-                               filters.snap_overlap)
+            shift, gap = snap_shift(contact, verts * si + ti, faces, filters.snap_voxels,
+                                    filters.snap_overlap)
             ti = ti + shift
-        suggestions.append(Suggestion(
+        sug = Suggestion(
             verts=to_world(verts, si, ti, cond.frame), faces=faces,                   # 9
             label=models.labels[int(labels[i])], label_prob=float(label_prob[i]),
             latent=z[i].numpy().copy(), scale=si, translation=ti,
             scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i]),
-                    "snap": float(np.linalg.norm(shift))}))
+                    "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap)})
+        if rank < passing and gap > 1.0 and len(held) < n:
+            held.append(sug)
+            stats.detached += 1
+            continue
+        if rank < passing:
+            stats.kept += 1
+        else:
+            stats.fallback += 1
+        suggestions.append(sug)
         lap("decode_mesh", 0.3 + 0.7 * len(suggestions) / n)
+    for sug in held[:n - len(suggestions)]:
+        stats.fallback += 1
+        suggestions.append(sug)
     if not suggestions:
         raise AssemblyError(f"the {model} model produced no usable part for this assembly "
                             f"(all {m} candidates decoded empty); try another seed or model")

@@ -35,6 +35,7 @@ class FilterStats:
     empty: int = 0
     kept: int = 0
     fallback: int = 0  # returned although filtered out, because too few candidates passed
+    detached: int = 0  # passed at 32^3 but its mesh does not reach the assembly: held back
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)

@@ -201,7 +201,8 @@ class Session:
                    resolution: int = 64) -> list[SynthesizedShape]:
         """The paper's iterative loop with automated selection: one initial part, then
         ``iterations`` rounds; each shape so far grows into ``branching`` shapes per round
-        (suggestions drawn farthest-point, so branches differ). Returns every leaf shape."""
+        (suggestions drawn farthest-point, so branches differ). A shape stops growing when a
+        round offers only labels it already has. Returns every leaf shape."""
         if iterations < 0 or branching < 1:
             raise AssemblyError("iterations must be >= 0 and branching >= 1")
         start = self.initial_parts(1, seed, start_label or self.labels[0],
@@ -215,7 +216,13 @@ class Session:
                 step_seed = int(np.random.SeedSequence([seed, it, k]).generate_state(1)[0])
                 rnd = pipeline.suggest_round(self.models, asm, branching, model, step_seed,
                                              resolution=resolution, filters=self.filters)
-                for b, sug in enumerate(rnd.suggestions):
+                # A part whose label the shape already has (a second set of legs) means no
+                # candidate offered what it lacks: the shape is complete (3-part chairs exist).
+                present = {p.label for p in leaf.parts}
+                new = [sug for sug in rnd.suggestions if sug.label not in present]
+                if not new:
+                    grown.append(leaf)
+                for b, sug in enumerate(new):
                     grown.append(SynthesizedShape(leaf.parts + [sug], leaf.path + (b,)))
             leaves = grown
         return leaves
