@@ -207,7 +207,7 @@ def test_cli_on_three_shapes(tmp_path):
     out = tmp_path / "out.json"
     rc = E.main(["--category", "chair", "--weights", str(WEIGHTS), "--data", str(data),
                  "--json", str(out), "--n", "3", "--psn", "cimle", "--psn", "cgan",
-                 "--sections", "diversity,synthesis,placement",
+                 "--sections", "diversity,synthesis,placement,models",
                  "--retrieval-pairs-per-shape", "2", "--baseline-seconds", "5",
                  "--train-baselines", "--baseline-dir", str(tmp_path / "baselines")])
     assert rc == 0
@@ -224,3 +224,6 @@ def test_cli_on_three_shapes(tmp_path):
     assert set(r["placement_failures"]) == {"assembly_aware", "geometry_only"}
     assert all(0 <= k <= 3 for k in r["placement_failures"].values())
     assert r["details"]["diversity"]["cimle"]["rounds"] == 3
+    mm = r["details"]["models"]
+    assert 0 < mm["placed_iou"] <= mm["placed_iou_ceiling"] + 0.05 and mm["pcn_iou"] > 0.3
+    assert mm["placement_translation_error"] < mm["geometry_only_placement_translation_error"]

@@ -63,6 +63,7 @@ BOX_TOLERANCE = 1.0 / GRID  # positioning: one shape voxel outside [-0.5, 0.5]^3
 MISPLACED_T = 0.05          # placement check: translation error > 5 % of the shape extent (1)
 MISPLACED_S = 0.15          # placement check: scale error > 15 %
 BASELINE_SECONDS = 180.0
+DEFAULT_SECTIONS = "diversity,synthesis,placement"
 KD_WORKERS = 2              # threads per KD-tree query for the 2048-point COV/MMD matrix
 
 
@@ -444,6 +445,22 @@ def placement_check(session, ds, shapes: np.ndarray) -> dict:
     return {"shapes": int(len(shapes)), "parts": n_parts, "heads": res}
 
 
+def model_metrics(session, ds) -> dict:
+    """Issue 4's test-split figures re-measured on a bundle (what training records in the
+    manifest): PCN IoU and both heads' placement at 64^3 and 32^3, with the ceilings."""
+    from .train_pcn import evaluate_placement, prepare_data
+
+    data = prepare_data(ds)
+    aware = load_aware_localizer(session)
+    if aware is None:
+        raise engine_weights.WeightsError(f"{session.bundle}: no assembly-aware localiser")
+    out = evaluate_placement(session.models.autoencoder, aware, session.models.localizer_geometry,
+                             data, data.test, "cpu")
+    out["manifest"] = {k: v for k, v in session.manifest.get("metrics", {}).items()
+                       if isinstance(v, (int, float))}
+    return out
+
+
 def load_aware_localizer(session):
     if session.models.assembly_aware:
         return session.models.localizer
@@ -619,7 +636,33 @@ def render_section(category: str, r: dict) -> str:
             L.append(f"| {k} | {v['shapes_misplaced']} / {pl['shapes']} | "
                      f"{v['parts_misplaced']} / {pl['parts']} | {v['t_err_mean']:.4f} | "
                      f"{v['s_err_mean']:.1%} |")
-    L += ["", "### Targets", ""] + check_targets(r)
+    mm = r.get("models")
+    if mm:
+        man = mm.get("manifest", {})
+        L += ["", "### Model metrics on the test split (issue 4)", "",
+              f"{mm['n_test_parts']} test parts, each placed given the rest of its shape; the heads "
+              "see the PCN reconstruction; placed IoU = that reconstruction resampled by the "
+              "predicted (s, t) vs the ground-truth placed part. Ceilings: the ground-truth part "
+              "at its ground-truth placement, and the reconstruction at the ground-truth "
+              "placement.", "",
+              "| metric | assembly-aware | geometry-only | manifest (training) |",
+              "|---|---|---|---|",
+              f"| PCN IoU (32^3) | {mm['pcn_iou']:.3f} | | {_f(man.get('pcn_iou'), '.3f')} |",
+              f"| translation error (extent 1) | {mm['placement_translation_error']:.4f} | "
+              f"{mm['geometry_only_placement_translation_error']:.4f} | "
+              f"{_f(man.get('placement_translation_error'), '.4f')} |",
+              f"| median scale error | {mm['placement_scale_error']:.1%} | "
+              f"{mm['geometry_only_placement_scale_error']:.1%} | "
+              f"{_f(man.get('placement_scale_error'), '.3f')} |",
+              f"| placed IoU at 64^3 | {mm['placed_iou']:.3f} | "
+              f"{mm['geometry_only_placed_iou']:.3f} | |",
+              f"| placed IoU at 32^3 | {mm['placed_iou_32']:.3f} | "
+              f"{mm['geometry_only_placed_iou_32']:.3f} | {_f(man.get('placed_iou'), '.3f')} |",
+              f"| ceiling: GT part, GT placement (64^3) | {mm['placed_iou_ceiling']:.3f} | | |",
+              f"| ceiling: reconstruction, GT placement (64^3) | "
+              f"{mm['placed_iou_gt_placement']:.3f} | | |"]
+    if any(k in r for k in ("diversity", "synthesis", "placement")):
+        L += ["", "### Targets", ""] + check_targets(r)
     t = r["timings_s"]
     L += ["", "Timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in t.items())]
     return "\n".join(L) + "\n"
@@ -720,6 +763,10 @@ def run(args) -> dict:
         t0 = time.perf_counter()
         result["placement"] = placement_check(session, ds, test_shapes)
         lap("placement", t0)
+    if "models" in sections:
+        t0 = time.perf_counter()
+        result["models"] = model_metrics(session, ds)
+        lap("models", t0)
     timings["total"] = time.perf_counter() - t_start
     result["timings_s"] = timings
     return result
@@ -753,6 +800,14 @@ def command_line(args) -> str:
         parts.append("--quick")
     if args.n:
         parts.append(f"--n {args.n}")
+    for p in args.psn or []:
+        parts.append(f"--psn {p}")
+    if args.sections != DEFAULT_SECTIONS:
+        parts.append(f"--sections {args.sections}")
+    if args.train_baselines:
+        parts.append("--train-baselines")
+    if args.baseline_seconds != BASELINE_SECONDS:
+        parts.append(f"--baseline-seconds {args.baseline_seconds:g}")
     if args.report:
         parts.append("--report")
     return " ".join(parts)
@@ -770,7 +825,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help=f"{N_QUICK} items instead of {N_FULL}")
     p.add_argument("--n", type=int, help="items per section (overrides --quick)")
     p.add_argument("--psn", action="append", help="only these PSNs (repeatable)")
-    p.add_argument("--sections", default="diversity,synthesis,placement")
+    p.add_argument("--sections", default=DEFAULT_SECTIONS,
+                   help="comma-separated: diversity, synthesis, placement, models")
     p.add_argument("--train-baselines", action="store_true",
                    help="train the whole-shape baseline (else the cached one is used)")
     p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS)
@@ -794,6 +850,8 @@ def main(argv: list[str]) -> int:
     else:
         print(text)
     if args.report:
-        update_results(Path(args.results), args.category, result)
+        only_models = not any(k in result for k in ("diversity", "synthesis", "placement"))
+        update_results(Path(args.results), args.category + (" models" if only_models else ""),
+                       result)
         log(f"updated {args.results} (section {args.category})")
     return 0
