@@ -330,6 +330,17 @@ def test_weights_folder_resolution(monkeypatch, tmp_path):
     assert jobs.resolve_weights_dir("", "diverse_parts") == ""  # not an extension: shipped only
 
 
+def test_snap_preference_reaches_the_session(addon):
+    from diverse_parts.blender.preferences import session_options
+
+    opts = session_options()
+    assert opts["snap"] is True  # the default when no preferences exist (bpy module use)
+    on = jobs.get_session("chair", **opts)
+    off = jobs.get_session("chair", **{**opts, "snap": False})
+    assert on is not off and on.filters.snap_voxels > 0 and off.filters.snap_voxels == 0
+    assert jobs.get_session("chair", **opts) is on  # cached per option set
+
+
 # ---- the job runner: cancel during a real engine call -------------------------------------
 
 def test_cancel_stops_a_real_engine_call_and_changes_nothing(addon, weights_dir):

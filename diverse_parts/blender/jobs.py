@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from ..engine.selection import FilterConfig
 from ..engine.session import Session
 
 WEIGHTS_ENV = "DIVERSE_PARTS_WEIGHTS"
@@ -127,14 +128,15 @@ def resolve_weights_dir(pref_dir: str | None, package: str | None = None) -> str
 
 
 def get_session(category: str, device: str = "cpu", weights_dir: str = "",
-                threads: int | None = None) -> Session:
-    """One Session per (category, device, weights dir), loaded once (may take a second)."""
-    key = (category, device.lower(), weights_dir or "")
+                threads: int | None = None, snap: bool = True) -> Session:
+    """One Session per (category, device, weights dir, snap), loaded once (may take a second)."""
+    key = (category, device.lower(), weights_dir or "", bool(snap))
     with _sessions_lock:
         session = _sessions.get(key)
         if session is None:
+            filters = FilterConfig() if snap else FilterConfig(snap_voxels=0.0)
             session = Session(category, weights_dir=weights_dir or None, device=device.lower(),
-                              threads=threads or None)
+                              threads=threads or None, filters=filters)
             _sessions[key] = session
         return session
 

@@ -18,14 +18,15 @@ def get_preferences(context: bpy.types.Context | None = None) -> "DP_AddonPrefer
 
 
 def session_options(context: bpy.types.Context | None = None) -> dict:
-    """What the engine Session is built from: device, threads, extra weights folder."""
+    """What the engine Session is built from: device, threads, extra weights folder, snap."""
     from .jobs import resolve_weights_dir
 
     prefs = get_preferences(context)
     return {"device": prefs.device.lower() if prefs else "cpu",
             "threads": (prefs.threads or None) if prefs else None,
             "weights_dir": resolve_weights_dir(prefs.weights_dir if prefs else "",
-                                               addon_package())}
+                                               addon_package()),
+            "snap": bool(prefs.snap_contact) if prefs else True}
 
 
 def _default_n_changed(self, context: bpy.types.Context) -> None:
@@ -58,6 +59,13 @@ class DP_AddonPreferences(bpy.types.AddonPreferences):
         update=_default_n_changed,
     )
 
+    snap_contact: bpy.props.BoolProperty(  # type: ignore[valid-type]
+        name="Snap Into Contact",
+        description="Move a suggested part that stops just short of the selection (up to 4 "
+                    "voxels of 64) onto it",
+        default=True,
+    )
+
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
         layout.prop(self, "device")
@@ -68,6 +76,7 @@ class DP_AddonPreferences(bpy.types.AddonPreferences):
         used = resolve_weights_dir(self.weights_dir, addon_package())
         layout.label(text=f"Looking in: {used or '(shipped weights only)'}", icon="FILE_FOLDER")
         layout.prop(self, "default_n")
+        layout.prop(self, "snap_contact")
 
 
 classes = (DP_AddonPreferences,)
