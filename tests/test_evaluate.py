@@ -205,7 +205,11 @@ def test_cli_on_three_shapes(tmp_path):
     preprocess(generate_many("chair", 15, seed=3), "chair", data, source="procedural",
                resolution=64, samples=256, seed=3, progress=False)
     out = tmp_path / "out.json"
-    rc = E.main(["--category", "chair", "--weights", str(WEIGHTS), "--data", str(data),
+    import shutil
+
+    bundle = tmp_path / "weights" / "chair"
+    shutil.copytree(WEIGHTS, bundle)
+    rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out), "--n", "3", "--psn", "cimle", "--psn", "cgan",
                  "--sections", "diversity,synthesis,placement,models",
                  "--retrieval-pairs-per-shape", "2", "--baseline-seconds", "5",
@@ -227,3 +231,8 @@ def test_cli_on_three_shapes(tmp_path):
     mm = r["details"]["models"]
     assert 0 < mm["placed_iou"] <= mm["placed_iou_ceiling"] + 0.05 and mm["pcn_iou"] > 0.3
     assert mm["placement_translation_error"] < mm["geometry_only_placement_translation_error"]
+    # --update-manifest refuses data the bundle was not trained on, and changes nothing
+    before = (bundle / "manifest.json").read_bytes()
+    rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
+                 "--sections", "models", "--update-manifest"])
+    assert rc == 2 and (bundle / "manifest.json").read_bytes() == before

@@ -461,6 +461,31 @@ def model_metrics(session, ds) -> dict:
     return out
 
 
+PLACEMENT_KEYS = ("pcn_iou", "placement_translation_error", "placement_scale_error",
+                  "placed_iou", "placed_iou_32", "placed_iou_ceiling", "placed_iou_gt_placement",
+                  "geometry_only_placement_translation_error",
+                  "geometry_only_placement_scale_error", "geometry_only_placed_iou",
+                  "geometry_only_placed_iou_32")
+
+
+def update_manifest(session, mm: dict, command: str, dataset_hash: str | None) -> None:
+    """Write re-measured placement figures into the bundle's manifest "metrics" (weights
+    untouched; the file table is rebuilt and verified by load_bundle). Only from the dataset the
+    bundle was trained on: its test split is what the manifest's figures mean."""
+    want = session.manifest.get("dataset_hash")
+    if not want or dataset_hash != want:
+        raise engine_weights.WeightsError(
+            f"--update-manifest: the data (hash {str(dataset_hash)[:12]}) is not the dataset "
+            f"{session.bundle} was trained on (hash {str(want)[:12]}); manifest left unchanged")
+    man = dict(session.manifest)
+    man.pop("models", None)
+    man.pop("files", None)
+    man["metrics"] = {**man.get("metrics", {}), **{k: mm[k] for k in PLACEMENT_KEYS}}
+    man["metrics_remeasured"] = {"keys": list(PLACEMENT_KEYS), "command": command}
+    engine_weights.write_manifest(session.bundle, man)
+    engine_weights.load_bundle(session.bundle)
+
+
 def load_aware_localizer(session):
     if session.models.assembly_aware:
         return session.models.localizer
@@ -766,6 +791,10 @@ def run(args) -> dict:
     if "models" in sections:
         t0 = time.perf_counter()
         result["models"] = model_metrics(session, ds)
+        if args.update_manifest:
+            update_manifest(session, result["models"], result["command"],
+                            ds.meta.get("hash"))
+            log(f"updated {session.bundle / 'manifest.json'}")
         lap("models", t0)
     timings["total"] = time.perf_counter() - t_start
     result["timings_s"] = timings
@@ -808,6 +837,8 @@ def command_line(args) -> str:
         parts.append("--train-baselines")
     if args.baseline_seconds != BASELINE_SECONDS:
         parts.append(f"--baseline-seconds {args.baseline_seconds:g}")
+    if getattr(args, "update_manifest", False):
+        parts.append("--update-manifest")
     if args.report:
         parts.append("--report")
     return " ".join(parts)
@@ -830,6 +861,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--train-baselines", action="store_true",
                    help="train the whole-shape baseline (else the cached one is used)")
     p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS)
+    p.add_argument("--update-manifest", action="store_true",
+                   help="with the models section: write its figures into the bundle's manifest")
     p.add_argument("--baseline-dir", help="where the trained whole-shape baseline is cached "
                    "(default runs/<category>/baselines)")
     p.add_argument("--retrieval-pairs-per-shape", type=int, default=None)
