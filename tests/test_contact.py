@@ -1,7 +1,8 @@
 """Contact snap (engine/contact.py) on hand-made boxes, and in a real suggestion round."""
 import numpy as np
 
-from diverse_parts.engine.contact import ContactField, _grid, gap_and_overlap, snap_shift
+from diverse_parts.engine.contact import (ContactField, _grid, detached_pieces, gap_and_overlap,
+                                          snap_shift)
 from tests.meshes import cube
 
 R = 64
@@ -30,6 +31,20 @@ def test_a_part_floating_three_voxels_above_comes_down_to_touch():
     assert shift[2] < 0 and abs(shift[0]) < 1e-9 and abs(shift[1]) < 1e-9
     gap2, ov = gap_and_overlap(fl, _grid(v + shift, f, R))
     assert gap2 <= 1 and ov <= 0.1
+
+
+def test_a_leg_broken_in_two_has_one_detached_piece():
+    fl = field()
+    legs = [box((x - 0.03, y - 0.03, -0.45), (x + 0.03, y + 0.03, -0.05))
+            for x in (-0.25, 0.25) for y in (-0.25, 0.25)]
+    whole = (np.concatenate([v + 0 for v, _ in legs]),
+             np.concatenate([f + 8 * k for k, (_, f) in enumerate(legs)]))
+    assert detached_pieces(fl, *whole) == 0  # four pieces, each under the seat
+    upper = box((0.22, 0.22, -0.2), (0.28, 0.28, -0.05))
+    lower = box((0.22, 0.22, -0.45), (0.28, 0.28, -0.3))   # the gap leaves it floating
+    v = np.concatenate([legs[0][0], upper[0], lower[0]])
+    f = np.concatenate([legs[0][1], upper[1] + 8, lower[1] + 16])
+    assert detached_pieces(fl, v, f) == 1
 
 
 def test_touching_far_or_overlapping_parts_stay():

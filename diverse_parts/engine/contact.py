@@ -52,6 +52,17 @@ def gap_and_overlap(field: ContactField, part: np.ndarray) -> tuple[float, float
     return float(field.distance[part].min()), float((part & field.grid).sum()) / n
 
 
+def detached_pieces(field: ContactField, verts: np.ndarray, faces: np.ndarray) -> int:
+    """Pieces (26-connected, at the field's resolution) of the part that do not touch the
+    assembly: a leg broken in two leaves its lower half floating."""
+    part = _grid(verts, faces, field.grid.shape[0])
+    lab, n = ndimage.label(part, np.ones((3, 3, 3)))
+    if n == 0 or not field.grid.any():
+        return 0
+    near = ndimage.minimum(field.distance, lab, index=np.arange(1, n + 1))
+    return int((np.asarray(near) > 1.0).sum())
+
+
 def snap_shift(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: float,
                max_overlap: float) -> tuple[np.ndarray, float]:
     """``(shift, gap)``: the translation (shape frame, [3]) that brings the part at ``verts``

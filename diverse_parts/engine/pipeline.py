@@ -23,7 +23,7 @@ import torch
 
 from . import frames
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
-from .contact import ContactField, snap_shift
+from .contact import ContactField, detached_pieces, snap_shift
 from .extract import extract_part_mesh
 from .meshing import MeshingError
 from .models.pcn import prepare_volume
@@ -384,7 +384,10 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             latent=z[i].numpy().copy(), scale=si, translation=ti,
             scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i]),
                     "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap)})
-        if rank < passing and gap > 1.0 and len(held) < n:
+        pieces = (detached_pieces(contact, verts * si + ti, faces)
+                  if contact is not None and gap <= 1.0 else 0)
+        sug.scores["detached_pieces"] = pieces
+        if rank < passing and (gap > 1.0 or pieces) and len(held) < n:
             held.append(sug)
             stats.detached += 1
             continue
