@@ -52,37 +52,51 @@ def gap_and_overlap(field: ContactField, part: np.ndarray) -> tuple[float, float
     return float(field.distance[part].min()), float((part & field.grid).sum()) / n
 
 
-def detached_pieces(field: ContactField, verts: np.ndarray, faces: np.ndarray) -> int:
-    """Pieces (26-connected, at the field's resolution) of the part that do not touch the
-    assembly: a leg broken in two leaves its lower half floating."""
-    part = _grid(verts, faces, field.grid.shape[0])
-    lab, n = ndimage.label(part, np.ones((3, 3, 3)))
-    if n == 0 or not field.grid.any():
+def shifted(grid: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """``grid`` moved by whole voxels ``k [3]`` (what falls off the box is lost)."""
+    out = np.zeros_like(grid)
+    src = tuple(slice(max(0, -d), grid.shape[a] - max(0, d)) for a, d in enumerate(k))
+    dst = tuple(slice(max(0, d), grid.shape[a] - max(0, -d)) for a, d in enumerate(k))
+    out[dst] = grid[src]
+    return out
+
+
+def detached_pieces(field: ContactField, part: np.ndarray) -> int:
+    """Pieces (26-connected) of the part grid that do not touch the assembly: a leg broken in
+    two leaves its lower half floating."""
+    if not field.grid.any() or not part.any():
         return 0
-    near = ndimage.minimum(field.distance, lab, index=np.arange(1, n + 1))
-    return int((np.asarray(near) > 1.0).sum())
+    lab, n = ndimage.label(part, np.ones((3, 3, 3)))
+    near = np.full(n + 1, np.inf)
+    np.minimum.at(near, lab[part], field.distance[part])
+    return int((near[1:] > 1.0).sum())
 
 
-def snap_shift(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: float,
-               max_overlap: float) -> tuple[np.ndarray, float]:
-    """``(shift, gap)``: the translation (shape frame, [3]) that brings the part at ``verts``
-    (shape frame) into contact with the assembly — zeros when it already touches, is too far,
-    or cannot touch without overlapping more than ``max_overlap`` — and the part's voxel gap to
-    the assembly after it (<= 1: touching; inf: empty part or assembly)."""
+@dataclass
+class Snap:
+    shift: np.ndarray   # shape-frame translation [3] (whole voxels)
+    gap: float          # voxel gap to the assembly after it (<= 1: touching; inf: empty)
+    detached: int       # pieces of the part that touch nothing after it
+
+
+def snap(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: float,
+         max_overlap: float) -> Snap:
+    """Bring the part at ``verts`` (shape frame) into contact with the assembly: no move when it
+    already touches, is too far, or cannot touch without overlapping more than ``max_overlap``.
+    One voxelisation; candidate moves are whole-voxel shifts of that grid."""
     res = field.grid.shape[0]
     part = _grid(verts, faces, res)
     gap, _ = gap_and_overlap(field, part)
-    if not np.isfinite(gap) or gap <= 1.0 or gap > max_gap:
-        return np.zeros(3), gap
-    cells = np.argwhere(part)
-    k = int(np.argmin(field.distance[part]))
-    p = cells[k]
-    a = field.nearest[(slice(None),) + tuple(p)]
-    v = (a - p).astype(np.float64)
-    for depth in (1.0, 0.0):  # stop one voxel short; else meet it
-        shift = v * (gap - depth) / gap / res
-        moved = _grid(verts + shift, faces, res)
-        g2, ov = gap_and_overlap(field, moved)
-        if g2 <= 1.0 and ov <= max_overlap:
-            return shift, g2
-    return np.zeros(3), gap
+    move = np.zeros(3, np.int64)
+    if np.isfinite(gap) and 1.0 < gap <= max_gap:
+        cells = np.argwhere(part)
+        p = cells[int(np.argmin(field.distance[part]))]
+        v = (field.nearest[(slice(None),) + tuple(p)] - p).astype(np.float64)
+        for depth in (1.0, 0.0):  # stop one voxel short; else meet it
+            k = np.rint(v * (gap - depth) / gap).astype(np.int64)
+            moved = shifted(part, k)
+            g2, ov = gap_and_overlap(field, moved)
+            if g2 <= 1.0 and ov <= max_overlap:
+                part, gap, move = moved, g2, k
+                break
+    return Snap(move / res, gap, detached_pieces(field, part))

@@ -23,7 +23,7 @@ import torch
 
 from . import frames
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
-from .contact import ContactField, detached_pieces, snap_shift
+from .contact import ContactField, snap
 from .extract import extract_part_mesh
 from .meshing import MeshingError
 from .models.pcn import prepare_volume
@@ -362,7 +362,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     contact = ContactField.of(cond.grid) if filters.snap_voxels > 0 else None
     suggestions: list[Suggestion] = []
     # Meshes of candidates that touched at 32^3 but whose decoded part stays detached after the
-    # snap: handed back only if too few others mesh (at most n of them, bounding extra decodes).
+    # snap, or has a piece that touches nothing: handed back only if too few others mesh (at
+    # most n of them, bounding the extra decodes).
     held: list[Suggestion] = []
     for rank, i in enumerate(ranking):
         if len(suggestions) == n:
@@ -373,20 +374,18 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             stats.empty += 1
             continue
         si, ti = float(s[i]), t[i].double().numpy()
-        shift, gap = np.zeros(3), 0.0
+        shift, gap, pieces = np.zeros(3), 0.0, 0
         if contact is not None:
-            shift, gap = snap_shift(contact, verts * si + ti, faces, filters.snap_voxels,
-                                    filters.snap_overlap)
+            got = snap(contact, verts * si + ti, faces, filters.snap_voxels, filters.snap_overlap)
+            shift, gap, pieces = got.shift, got.gap, got.detached
             ti = ti + shift
         sug = Suggestion(
             verts=to_world(verts, si, ti, cond.frame), faces=faces,                   # 9
             label=models.labels[int(labels[i])], label_prob=float(label_prob[i]),
             latent=z[i].numpy().copy(), scale=si, translation=ti,
             scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i]),
-                    "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap)})
-        pieces = (detached_pieces(contact, verts * si + ti, faces)
-                  if contact is not None and gap <= 1.0 else 0)
-        sug.scores["detached_pieces"] = pieces
+                    "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap),
+                    "detached_pieces": int(pieces)})
         if rank < passing and (gap > 1.0 or pieces) and len(held) < n:
             held.append(sug)
             stats.detached += 1
