@@ -1,7 +1,7 @@
 """Contact snap (engine/contact.py) on hand-made boxes, and in a real suggestion round."""
 import numpy as np
 
-from diverse_parts.engine.contact import (ContactField, _grid, detached_pieces, gap_and_overlap,
+from diverse_parts.engine.contact import (ContactField, box_grid, detached_pieces, gap_and_overlap,
                                           snap)
 from tests.meshes import cube
 
@@ -18,19 +18,19 @@ SEAT = box((-0.3, -0.3, -0.05), (0.3, 0.3, 0.05))
 
 
 def field():
-    return ContactField.of(_grid(*SEAT, R))
+    return ContactField.of(box_grid(*SEAT, R))
 
 
 def test_a_part_floating_three_voxels_above_comes_down_to_touch():
     v, f = box((-0.3, 0.2, 0.05 + 3 / R), (0.3, 0.28, 0.45))
     fl = field()
-    gap, _ = gap_and_overlap(fl, _grid(v, f, R))
+    gap, _ = gap_and_overlap(fl, box_grid(v, f, R))
     assert gap > 2
     got = snap(fl, v, f, max_gap=4, max_overlap=0.1)
     shift = got.shift
     assert got.gap <= 1 and got.detached == 0
     assert shift[2] < 0 and abs(shift[0]) < 1e-9 and abs(shift[1]) < 1e-9
-    gap2, ov = gap_and_overlap(fl, _grid(v + shift, f, R))
+    gap2, ov = gap_and_overlap(fl, box_grid(v + shift, f, R))
     assert gap2 <= 1 and ov <= 0.1
 
 
@@ -40,12 +40,12 @@ def test_a_leg_broken_in_two_has_one_detached_piece():
             for x in (-0.25, 0.25) for y in (-0.25, 0.25)]
     whole = (np.concatenate([v + 0 for v, _ in legs]),
              np.concatenate([f + 8 * k for k, (_, f) in enumerate(legs)]))
-    assert detached_pieces(fl, _grid(*whole, R)) == 0  # four pieces, each under the seat
+    assert detached_pieces(fl, box_grid(*whole, R)) == 0  # four pieces, each under the seat
     upper = box((0.22, 0.22, -0.2), (0.28, 0.28, -0.05))
     lower = box((0.22, 0.22, -0.45), (0.28, 0.28, -0.3))   # the gap leaves it floating
     v = np.concatenate([legs[0][0], upper[0], lower[0]])
     f = np.concatenate([legs[0][1], upper[1] + 8, lower[1] + 16])
-    assert detached_pieces(fl, _grid(v, f, R)) == 1
+    assert detached_pieces(fl, box_grid(v, f, R)) == 1
 
 
 def test_touching_far_or_overlapping_parts_stay():

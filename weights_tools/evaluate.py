@@ -39,8 +39,8 @@ from scipy import ndimage
 
 from diverse_parts.engine import weights as engine_weights
 from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
+from diverse_parts.engine.contact import box_grid
 from diverse_parts.engine.models.pcn import prepare_volume
-from diverse_parts.engine.voxelize import VoxelizeError, voxelize
 
 from . import baselines as B
 from . import metrics as M
@@ -98,10 +98,7 @@ def shape_points(meshes: list[tuple[np.ndarray, np.ndarray]], seed: int) -> np.n
 
 def voxel_grid(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """64^3 solid grid over [-0.5, 0.5]^3 (empty when the mesh encloses no voxel centre)."""
-    try:
-        return voxelize(verts, faces, GRID, (-0.5,) * 3, (0.5,) * 3, allow_empty=True)
-    except VoxelizeError:
-        return np.zeros((GRID,) * 3, bool)
+    return box_grid(verts, faces, GRID)
 
 
 def part_frame_points(grid: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:

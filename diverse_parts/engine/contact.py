@@ -36,7 +36,9 @@ class ContactField:
         return cls(g, dist, idx)
 
 
-def _grid(verts: np.ndarray, faces: np.ndarray, res: int) -> np.ndarray:
+def box_grid(verts: np.ndarray, faces: np.ndarray, res: int) -> np.ndarray:
+    """Solid ``res``^3 grid of a mesh over the shape box (empty when it encloses no voxel
+    centre)."""
     try:
         return voxelize(verts, faces, res, *BOX, allow_empty=True)
     except VoxelizeError:
@@ -85,7 +87,7 @@ def snap(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: flo
     already touches, is too far, or cannot touch without overlapping more than ``max_overlap``.
     One voxelisation; candidate moves are whole-voxel shifts of that grid."""
     res = field.grid.shape[0]
-    part = _grid(verts, faces, res)
+    part = box_grid(verts, faces, res)
     gap, _ = gap_and_overlap(field, part)
     move = np.zeros(3, np.int64)
     if np.isfinite(gap) and 1.0 < gap <= max_gap:
