@@ -363,7 +363,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     suggestions: list[Suggestion] = []
     # Meshes of candidates that touched at 32^3 but whose decoded part stays detached after the
     # snap, or has a piece that touches nothing: handed back only if too few others mesh (at
-    # most n of them, bounding the extra decodes).
+    # most max(n, 4) of them, bounding the extra decodes; automated synthesis asks for n = 1).
     held: list[Suggestion] = []
     for rank, i in enumerate(ranking):
         if len(suggestions) == n:
@@ -386,7 +386,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i]),
                     "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap),
                     "detached_pieces": int(pieces)})
-        if rank < passing and (gap > 1.0 or pieces) and len(held) < n:
+        if rank < passing and (gap > 1.0 or pieces) and len(held) < max(n, 4):
             held.append(sug)
             stats.detached += 1
             continue
