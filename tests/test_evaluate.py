@@ -165,7 +165,10 @@ def test_latent_gan_moves_toward_training_latents(ds, shape_ae):
     gan = B.LatentGAN(SMALL_AE.latent_dim, SMALL_AE.noise_dim, SMALL_AE.gan_hidden)
     gan.set_range(z)
     before = latent_chamfer(gan, z)
-    info = B.train_latent_gan(gan, z, seconds=60, seed=0, max_steps=100, log=lambda m: None)
+    # no time budget: the step count, not the machine's load, decides (a loaded CI box took
+    # 60 s for 31 steps)
+    info = B.train_latent_gan(gan, z, seconds=float("inf"), seed=0, max_steps=100,
+                              log=lambda m: None)
     after = latent_chamfer(gan, z)
     assert info["gan_steps"] == 100 and info["gan_critic_steps"] == 500
     assert after < 0.8 * before, (before, after)
