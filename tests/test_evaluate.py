@@ -157,10 +157,13 @@ def latent_chamfer(gan, z, n=256, seed=5):
     return float(d.min(1).values.mean() + d.min(0).values.mean())
 
 
-def test_latent_gan_moves_toward_training_latents(ds, shape_ae):
-    model, _ = shape_ae
-    with torch.no_grad():
-        z = model.encode(B.shape_volumes(ds, ds.train_shapes, SMALL_AE.res))
+def test_latent_gan_moves_toward_training_latents():
+    # Seeded latents (three clusters in the AE's (0, 1) range), not a time-budgeted AE's: what
+    # a loaded machine trains in 1.5 s would change the target and the outcome.
+    g0 = torch.Generator().manual_seed(3)
+    centres = torch.rand(3, SMALL_AE.latent_dim, generator=g0) * 0.6 + 0.2
+    z = (centres[torch.arange(240) % 3]
+         + 0.03 * torch.randn(240, SMALL_AE.latent_dim, generator=g0)).clamp(0, 1)
     torch.manual_seed(0)
     gan = B.LatentGAN(SMALL_AE.latent_dim, SMALL_AE.noise_dim, SMALL_AE.gan_hidden)
     gan.set_range(z)
