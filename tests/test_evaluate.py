@@ -237,6 +237,13 @@ def test_cli_on_three_shapes(tmp_path):
     mm = r["details"]["models"]
     assert 0 < mm["placed_iou"] <= mm["placed_iou_ceiling"] + 0.05 and mm["pcn_iou"] > 0.3
     assert mm["placement_translation_error"] < mm["geometry_only_placement_translation_error"]
+    assert r["details"]["synthesis"]["imnet_baseline"]["trained_in_this_run"] is True
+    # the baseline is trained once per dataset and budget, then reused; another budget retrains
+    ds3 = load_dataset(data)
+    _, info, trained = E.get_shape_ae(ds3, "chair", False, 5.0, tmp_path / "baselines")
+    assert not trained and info["dataset_hash"] == ds3.meta["hash"]
+    _, info, trained = E.get_shape_ae(ds3, "chair", False, 1.0, tmp_path / "baselines")
+    assert trained and info["budget_seconds"] == 1.0
     # --update-manifest refuses data the bundle was not trained on, and changes nothing
     before = (bundle / "manifest.json").read_bytes()
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),

@@ -334,7 +334,7 @@ def save_baseline(directory: Path, name: str, model: nn.Module, cfg, info: dict)
 def load_shape_ae(directory: Path, name: str = "shape_ae") -> tuple[ShapeAE, dict]:
     rec_path, st = directory / f"{name}.json", directory / f"{name}.safetensors"
     if not rec_path.is_file() or not st.is_file():
-        raise WeightsError(f"{directory}: no cached {name} (train it with --train-baselines)")
+        raise WeightsError(f"{directory}: no cached {name}")
     rec = json.loads(rec_path.read_text())
     if sha256_file(st) != rec.get("sha256"):
         raise WeightsError(f"{st}: sha256 mismatch")
@@ -342,7 +342,7 @@ def load_shape_ae(directory: Path, name: str = "shape_ae") -> tuple[ShapeAE, dic
     try:
         model.load_state_dict(load_file(str(st)))
     except RuntimeError as exc:   # e.g. a cache from before the latent GAN (Gaussian buffers)
-        raise WeightsError(f"{st}: does not match ShapeAE (retrain with --train-baselines): "
+        raise WeightsError(f"{st}: does not match ShapeAE (an older cache; it will be retrained): "
                            f"{exc}") from exc
     return model.eval(), rec.get("extra", {})
 

@@ -497,19 +497,29 @@ def baseline_dir(category: str, root: Path = Path("runs")) -> Path:
     return root / category / "baselines"
 
 
-def get_shape_ae(ds, category: str, train: bool, seconds: float, directory: Path | None = None
-                 ) -> tuple[B.ShapeAE, dict] | None:
+def get_shape_ae(ds, category: str, retrain: bool, seconds: float, directory: Path | None = None
+                 ) -> tuple[B.ShapeAE, dict, bool] | None:
+    """The whole-shape baseline: ``(model, training info, trained_now)``.
+
+    Training is a training step, not evaluation (our own models are not trained by this
+    command either): a cached baseline trained on this dataset (same hash) with the same CPU
+    budget is reused; otherwise, or with ``retrain``, it is trained and cached."""
     d = directory or baseline_dir(category)
-    if train:
-        log(f"training the whole-shape AE baseline for {seconds:.0f} s")
-        model, info = B.train_shape_ae(ds, seconds, log=log)
-        B.save_baseline(d, "shape_ae", model, model.cfg, info)
-        return model, info
-    try:
-        return B.load_shape_ae(d)
-    except engine_weights.WeightsError as exc:
-        log(f"whole-shape baseline skipped: {exc}")
-        return None
+    want = ds.meta.get("hash")
+    if not retrain:
+        try:
+            model, info = B.load_shape_ae(d)
+        except engine_weights.WeightsError as exc:
+            log(f"no usable cached whole-shape baseline ({exc})")
+        else:
+            if info.get("dataset_hash") == want and info.get("budget_seconds") == seconds:
+                return model, info, False
+            log("the cached whole-shape baseline was trained on other data or budget")
+    log(f"training the whole-shape AE baseline for {seconds:.0f} s")
+    model, info = B.train_shape_ae(ds, seconds, log=log)
+    info = {**info, "dataset_hash": want, "budget_seconds": seconds}
+    B.save_baseline(d, "shape_ae", model, model.cfg, info)
+    return model, info, True
 
 
 # ---- docs/RESULTS.md section ------------------------------------------------------------------
@@ -573,12 +583,22 @@ def check_targets(r: dict) -> list[str]:
     return out
 
 
+def run_time(t: dict) -> str:
+    """The evaluation's own wall time; baseline training (done once per dataset and budget,
+    then cached) is stated apart."""
+    train = t.get("baseline_training", 0.0)
+    out = f"Evaluation time {(t['total'] - train) / 60:.1f} min on this machine (2 CPU cores)"
+    if train:
+        out += f", plus {train / 60:.1f} min training the whole-shape baseline in this run"
+    return out + "."
+
+
 def render_section(category: str, r: dict) -> str:
     cmd = r.get("command", "")
     L = [f"## Evaluation: {category}", "",
          f"Regenerate: `{cmd}` ({r['n']} items per section; weights `{r['weights']}`, data "
          f"`{r['data']}`, dataset hash `{str(r.get('dataset_hash'))[:12]}`). "
-         f"Run time {r['timings_s']['total'] / 60:.1f} min on this machine (2 CPU cores).", ""]
+         f"{run_time(r['timings_s'])}", ""]
     div = r.get("diversity")
     if div:
         L += ["### Suggestion diversity (paper Table 1)", "",
@@ -772,13 +792,16 @@ def run(args) -> dict:
         syn["training_set"] = score_synthesis(test_points(ds, train_pick), ctx)
         lap("synthesis_training_set", t0)
         t0 = time.perf_counter()
-        ae = get_shape_ae(ds, args.category, args.train_baselines, args.baseline_seconds,
-                          Path(args.baseline_dir) if args.baseline_dir else None)
-        if ae is not None:
-            meshes, empty = B.sample_shape_meshes(ae[0], n, seed=0)
-            gen = np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)])
-            syn["imnet_baseline"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
-                               "training": ae[1]}
+        ae, info, trained = get_shape_ae(ds, args.category, args.train_baselines,
+                                         args.baseline_seconds,
+                                         Path(args.baseline_dir) if args.baseline_dir else None)
+        if trained:  # reported apart from the evaluation's own time
+            lap("baseline_training", t0)
+            t0 = time.perf_counter()
+        meshes, empty = B.sample_shape_meshes(ae, n, seed=0)
+        gen = np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)])
+        syn["imnet_baseline"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
+                                 "training": info, "trained_in_this_run": trained}
         lap("synthesis_imnet_baseline", t0)
         result["synthesis"] = syn
     if "placement" in sections:
@@ -856,7 +879,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--sections", default=DEFAULT_SECTIONS,
                    help="comma-separated: diversity, synthesis, placement, models")
     p.add_argument("--train-baselines", action="store_true",
-                   help="train the whole-shape baseline (else the cached one is used)")
+                   help="retrain the whole-shape baseline even when one trained on this dataset "
+                   "with this budget is cached")
     p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS)
     p.add_argument("--update-manifest", action="store_true",
                    help="with the models section: write its figures into the bundle's manifest")

@@ -57,25 +57,45 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(d.min(1).values.mean() + d.min(0).values.mean())
 
 
-def chamfer_matrix(A, B, same: bool = False, workers: int = 1) -> np.ndarray:
-    """CD between every set of ``A [n, N, 3]`` and every set of ``B [m, M, 3]`` -> ``[n, m]``.
+class _Stacked:
+    """A collection of point sets (any sizes) as one array plus where each set starts."""
 
-    Exact nearest neighbours by KD-trees built once per set: one 2048 x 2048 pair costs a few
-    ms on one core, against ~40 ms for a dense torch distance matrix (memory-bound at K = 3).
-    ``same=True`` (B is A) computes only the upper triangle; ``workers`` threads per query."""
-    A = [np.asarray(a, np.float64).reshape(-1, 3) for a in A]
-    B = A if same else [np.asarray(b, np.float64).reshape(-1, 3) for b in B]
-    ta = [cKDTree(a) for a in A]
-    tb = ta if same else [cKDTree(b) for b in B]
-    out = np.zeros((len(A), len(B)))
-    for i, a in enumerate(A):
-        for j in range(i + 1 if same else 0, len(B)):
-            d_ab, _ = tb[j].query(a, workers=workers)
-            d_ba, _ = ta[i].query(B[j], workers=workers)
-            out[i, j] = np.mean(d_ab ** 2) + np.mean(d_ba ** 2)
+    def __init__(self, sets):
+        sets = [np.asarray(x, np.float64).reshape(-1, 3) for x in sets]
+        if any(len(x) == 0 for x in sets):
+            raise ValueError("Chamfer distance of an empty point set")
+        self.sets = sets
+        self.sizes = np.array([len(x) for x in sets], np.int64)
+        self.starts = np.r_[0, np.cumsum(self.sizes)[:-1]].astype(np.int64)
+        self.flat = np.concatenate(sets) if sets else np.zeros((0, 3))
+
+    def mean_sq_to(self, tree: cKDTree, workers: int) -> np.ndarray:
+        """Mean squared distance from each set's points to ``tree``'s set -> ``[n_sets]``."""
+        d, _ = tree.query(self.flat, workers=workers)
+        return np.add.reduceat(d * d, self.starts) / self.sizes
+
+
+def chamfer_matrix(A, B, same: bool = False, workers: int = 1) -> np.ndarray:
+    """CD between every set of ``A`` (n sets, any sizes) and every set of ``B`` (m) -> ``[n, m]``.
+
+    Exact nearest neighbours by KD-trees built once per set. Each tree is queried once with
+    every point of the other collection stacked (n + m large queries instead of 2 n m small
+    ones), so ``workers`` threads split real work rather than many 2048-point calls.
+    ``same=True`` (B is A): one direction per tree gives the whole matrix (CD = D + D^T)."""
+    a = _Stacked(A)
     if same:
-        out = out + out.T
-    return out
+        if len(a.sets) == 0:
+            return np.zeros((0, 0))
+        d = np.stack([a.mean_sq_to(cKDTree(x), workers) for x in a.sets], 1)
+        out = d + d.T
+        np.fill_diagonal(out, 0.0)
+        return out
+    b = _Stacked(B)
+    if len(a.sets) == 0 or len(b.sets) == 0:
+        return np.zeros((len(a.sets), len(b.sets)))
+    a_to_b = np.stack([a.mean_sq_to(cKDTree(x), workers) for x in b.sets], 1)
+    b_to_a = np.stack([b.mean_sq_to(cKDTree(x), workers) for x in a.sets], 0)
+    return a_to_b + b_to_a
 
 
 def subsample_sets(sets, k: int, seed: int = 0) -> np.ndarray:
