@@ -687,7 +687,7 @@ def render_section(category: str, r: dict) -> str:
               "predicted (s, t) vs the ground-truth placed part. Ceilings: the ground-truth part "
               "at its ground-truth placement, and the reconstruction at the ground-truth "
               "placement.", "",
-              "| metric | assembly-aware | geometry-only | manifest (training) |",
+              "| metric | assembly-aware | geometry-only | bundle manifest |",
               "|---|---|---|---|",
               f"| PCN IoU (32^3) | {mm['pcn_iou']:.3f} | | {_f(man.get('pcn_iou'), '.3f')} |",
               f"| translation error (extent 1) | {mm['placement_translation_error']:.4f} | "
@@ -697,9 +697,11 @@ def render_section(category: str, r: dict) -> str:
               f"{mm['geometry_only_placement_scale_error']:.1%} | "
               f"{_f(man.get('placement_scale_error'), '.3f')} |",
               f"| placed IoU at 64^3 | {mm['placed_iou']:.3f} | "
-              f"{mm['geometry_only_placed_iou']:.3f} | |",
+              f"{mm['geometry_only_placed_iou']:.3f} | {_f(man.get('placed_iou'), '.3f')} |",
               f"| placed IoU at 32^3 | {mm['placed_iou_32']:.3f} | "
-              f"{mm['geometry_only_placed_iou_32']:.3f} | {_f(man.get('placed_iou'), '.3f')} |",
+              f"{mm['geometry_only_placed_iou_32']:.3f} | {_f(man.get('placed_iou_32'), '.3f')} |",
+              f"| implicit decoder IoU (64^3, training stage) | | | "
+              f"{_f(man.get('decoder_iou'), '.3f')} |",
               f"| ceiling: GT part, GT placement (64^3) | {mm['placed_iou_ceiling']:.3f} | | |",
               f"| ceiling: reconstruction, GT placement (64^3) | "
               f"{mm['placed_iou_gt_placement']:.3f} | | |"]
