@@ -47,6 +47,8 @@ class ImplicitDecoder(nn.Module):
                 raise ValueError("this decoder needs the voxel prior volume")
             prior = frames.sample_volume(vox, points)
             points = torch.cat([points, prior[..., None].to(points.dtype)], -1)
+        if points.shape[0] == 1 and not torch.is_grad_enabled():
+            return self._forward_one(points[0], [zt[0] for zt in terms])[None]
         h = None
         for lin, zt in zip(self.layers, terms):
             w = lin.weight
@@ -55,6 +57,22 @@ class ImplicitDecoder(nn.Module):
             if h is not None:
                 pre = pre + F.linear(h, w[:, :nh])
             h = F.leaky_relu(pre, self.cfg.leaky)
+        return self.out(h)[..., 0]
+
+    def _forward_one(self, points: Tensor, terms: list[Tensor]) -> Tensor:
+        """Inference for one part, ``points [M, k]``: the same sums as ``forward_terms`` with the
+        latent term as the bias of the xyz product, the h product accumulated into it (addmm)
+        and the activation in place; meshing decodes ~10^5 points per part, and these memory
+        passes cost about as much as the matrix products."""
+        d, k = self.cfg.latent_dim, self.n_point
+        h = None
+        for lin, zt in zip(self.layers, terms):
+            w = lin.weight
+            nh = w.shape[1] - k - d
+            pre = F.linear(points, w[:, nh:nh + k], zt)
+            if h is not None:
+                pre = torch.addmm(pre, h, w[:, :nh].t())
+            h = F.leaky_relu_(pre, self.cfg.leaky)
         return self.out(h)[..., 0]
 
     def forward(self, points: Tensor, z: Tensor, vox: Tensor | None = None) -> Tensor:
