@@ -133,7 +133,7 @@ def test_shape_ae_baseline_roundtrip(ds, shape_ae, tmp_path):
 
 def test_shape_ae_rejects_a_gaussian_era_cache(shape_ae, tmp_path):
     """A cache written before the latent GAN (Gaussian buffers, no gan.*) is a WeightsError,
-    which evaluate turns into "baseline skipped", not a crash."""
+    on which evaluate retrains the baseline rather than crashing."""
     from safetensors.torch import save_file
 
     from diverse_parts.engine.weights import WeightsError, sha256_file
