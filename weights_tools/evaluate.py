@@ -498,7 +498,7 @@ def baseline_dir(category: str, root: Path = Path("runs")) -> Path:
 
 
 def get_shape_ae(ds, category: str, retrain: bool, seconds: float, directory: Path | None = None
-                 ) -> tuple[B.ShapeAE, dict, bool] | None:
+                 ) -> tuple[B.ShapeAE, dict, bool]:
     """The whole-shape baseline: ``(model, training info, trained_now)``.
 
     Training is a training step, not evaluation (our own models are not trained by this
