@@ -218,7 +218,7 @@ def test_cli_on_three_shapes(tmp_path):
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out), "--n", "3", "--psn", "cimle", "--psn", "cgan",
                  "--sections", "diversity,synthesis,placement,models",
-                 "--retrieval-pairs-per-shape", "2", "--baseline-seconds", "5",
+                 "--retrieval-pairs-per-shape", "2", "--baseline-seconds", "5", "--workers", "2",
                  "--train-baselines", "--baseline-dir", str(tmp_path / "baselines")])
     assert rc == 0
     r = json.loads(out.read_text())
@@ -244,6 +244,17 @@ def test_cli_on_three_shapes(tmp_path):
     assert not trained and info["dataset_hash"] == ds3.meta["hash"]
     _, info, trained = E.get_shape_ae(ds3, "chair", False, 1.0, tmp_path / "baselines")
     assert trained and info["budget_seconds"] == 1.0
+    # one process or two: every round's seed is its shape's rank, so the figures are the same
+    out1 = tmp_path / "one.json"
+    rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
+                 "--json", str(out1), "--n", "3", "--psn", "cimle", "--workers", "1",
+                 "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
+                 "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines")])
+    assert rc == 0
+    r1 = json.loads(out1.read_text())
+    assert r["details"]["workers"] > 1 and r1["details"]["workers"] == 1
+    for key in ("diversity", "counts", "synthesis"):
+        assert r1[key]["cimle"] == r[key]["cimle"]
     # --update-manifest refuses data the bundle was not trained on, and changes nothing
     before = (bundle / "manifest.json").read_bytes()
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),

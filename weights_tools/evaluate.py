@@ -20,6 +20,9 @@ Sections (``--quick``: 10 instead of 100 items everywhere):
    reconstruction of its own normalised grid, geometry-only head vs assembly-aware head (whose
    context is the union of the shape's other ground-truth parts).
 
+The PSNs' rounds (sections 1-3) are played by ``--workers`` processes, shapes interleaved; a
+round's seed is its shape's rank, so the figures do not depend on the split.
+
 Baselines (``weights_tools.baselines``): part retrieval, a whole-shape voxel AE + latent GAN
 (IM-NET style, ``imnet_baseline``), and the training set itself; ``test_parts`` (the other parts
 of each test shape at their true placement) calibrates the suggestion counts.
@@ -28,10 +31,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -263,9 +270,13 @@ def summarise_rounds(rounds: list[dict], n_sugg: int) -> dict:
     return res
 
 
-def psn_rounds(session, ds, shapes: np.ndarray, psn: str, bank: PartBank) -> list[dict]:
+def psn_rounds(session, ds, shapes: np.ndarray, psn: str, bank: PartBank,
+               ranks: Sequence[int] | None = None) -> list[dict]:
+    """One scored round per shape; the round's seed is the shape's rank in the test list
+    (``ranks``, default 0..), so a round does not depend on which worker plays it."""
     rounds = []
-    for rank, sh in enumerate(shapes):
+    for rank, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
+        rank = int(rank)
         p = initial_part(ds, int(sh))
         v, f = ds.part_mesh(p)
         asm = Assembly([PartMesh(v, f, label=ds.label_name(p))], frame=Frame((0.0, 0.0, 0.0), 1.0))
@@ -319,18 +330,27 @@ def ground_truth_rounds(ds, shapes: np.ndarray, bank: PartBank) -> list[dict]:
 
 # ---- 3. shape synthesis -----------------------------------------------------------------------
 
-def synth_psn(session, ds, shapes: np.ndarray, psn: str) -> tuple[np.ndarray, int]:
-    """Point sets of synthesized shapes; the k-th has the k-th test shape's part count."""
-    out, failed = [], 0
-    for k, sh in enumerate(shapes):
+def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
+                 ranks: Sequence[int] | None = None) -> list[np.ndarray | None]:
+    """Point sets of synthesized shapes (None where synthesis failed); the k-th has the k-th
+    test shape's part count and seed k (``ranks``, default 0..)."""
+    out: list[np.ndarray | None] = []
+    for k, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
+        k = int(k)
         n_parts = len(ds.parts_of_shape(int(sh)))
         try:
             leaf = session.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn)[0]
         except AssemblyError:
-            failed += 1
+            out.append(None)
             continue
         out.append(shape_points([(s.verts, s.faces) for s in leaf.parts], seed=k))
-    return np.stack(out) if out else np.zeros((0, SURFACE_POINTS, 3)), failed
+    return out
+
+
+def stack_synthesized(sets: list[np.ndarray | None]) -> tuple[np.ndarray, int]:
+    """(stacked point sets of the shapes that synthesized, number that failed)."""
+    ok = [x for x in sets if x is not None]
+    return (np.stack(ok) if ok else np.zeros((0, SURFACE_POINTS, 3))), len(sets) - len(ok)
 
 
 def synth_retrieval(retr: B.Retrieval, ds, shapes: np.ndarray) -> np.ndarray:
@@ -583,11 +603,13 @@ def check_targets(r: dict) -> list[str]:
     return out
 
 
-def run_time(t: dict) -> str:
+def run_time(t: dict, workers: int | None = None) -> str:
     """The evaluation's own wall time; baseline training (done once per dataset and budget,
     then cached) is stated apart."""
     train = t.get("baseline_training", 0.0)
-    out = f"Evaluation time {(t['total'] - train) / 60:.1f} min on this machine (2 CPU cores)"
+    out = (f"Evaluation time {(t['total'] - train) / 60:.1f} min on this machine "
+           f"({os.cpu_count()} CPU cores")
+    out += f", rounds played by {workers} processes)" if workers and workers > 1 else ")"
     if train:
         out += f", plus {train / 60:.1f} min training the whole-shape baseline in this run"
     return out + "."
@@ -598,7 +620,7 @@ def render_section(category: str, r: dict) -> str:
     L = [f"## Evaluation: {category}", "",
          f"Regenerate: `{cmd}` ({r['n']} items per section; weights `{r['weights']}`, data "
          f"`{r['data']}`, dataset hash `{str(r.get('dataset_hash'))[:12]}`). "
-         f"{run_time(r['timings_s'])}", ""]
+         f"{run_time(r['timings_s'], r.get('workers'))}", ""]
     div = r.get("diversity")
     if div:
         L += ["### Suggestion diversity (paper Table 1)", "",
@@ -725,91 +747,133 @@ def update_results(path: Path, category: str, r: dict) -> None:
     path.write_text(text)
 
 
+# ---- worker processes -------------------------------------------------------------------------
+# A suggestion round is half single-threaded numpy/scipy (voxelizing, marching cubes, snapping,
+# scoring): two processes with one torch thread each keep both cores busy where one process with
+# two threads idles one. Every round's seed is its shape's rank, so the split changes nothing.
+
+_WORKER: dict = {}
+
+
+def default_workers() -> int:
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def _worker_init(category: str, weights: str, data: str, bank: PartBank | None,
+                 threads: int) -> None:
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    _WORKER.update(ds=load_dataset(data), session=open_session(category, weights), bank=bank)
+
+
+def _worker_rounds(psn: str, ranks: list[int], shapes: list[int]) -> list[dict]:
+    w = _WORKER
+    return psn_rounds(w["session"], w["ds"], np.asarray(shapes), psn, w["bank"], ranks)
+
+
+def _worker_synth(psn: str, ranks: list[int], shapes: list[int]) -> list[np.ndarray | None]:
+    w = _WORKER
+    return synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks)
+
+
+class Workers:
+    """Plays a PSN's rounds over the test shapes in ``n`` processes (or in this one for n = 1),
+    shapes interleaved between them, results back in test order."""
+
+    def __init__(self, n: int, args, session, ds, bank: PartBank | None):
+        self.n, self.session, self.ds, self.bank = n, session, ds, bank
+        self.pool = None
+        if n > 1:
+            threads = max(1, (os.cpu_count() or 1) // n)
+            self.pool = ProcessPoolExecutor(
+                n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                initargs=(args.category, str(args.weights), str(args.data), bank, threads))
+
+    def _split(self, fn: Callable, local: Callable, psn: str, shapes: np.ndarray) -> list:
+        if self.pool is None:
+            return local(self.session, self.ds, shapes, psn)
+        ranks = list(range(len(shapes)))
+        chunks = [ranks[w::self.n] for w in range(self.n)]
+        futs = [self.pool.submit(fn, psn, c, [int(shapes[r]) for r in c]) for c in chunks if c]
+        out: list = [None] * len(shapes)
+        for c, f in zip([c for c in chunks if c], futs):
+            for r, v in zip(c, f.result()):
+                out[r] = v
+        return out
+
+    def rounds(self, psn: str, shapes: np.ndarray) -> list[dict]:
+        return self._split(_worker_rounds,
+                           lambda se, ds, sh, p: psn_rounds(se, ds, sh, p, self.bank), psn, shapes)
+
+    def synth(self, psn: str, shapes: np.ndarray) -> list[np.ndarray | None]:
+        return self._split(_worker_synth, synth_shapes, psn, shapes)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+            self.pool = None
+
+
 # ---- the run ----------------------------------------------------------------------------------
+
+@dataclass
+class RunState:
+    """What every section of one evaluation run shares."""
+    args: argparse.Namespace
+    ds: object
+    session: object
+    psns: list[str]
+    shapes: np.ndarray          # the test shapes evaluated
+    result: dict
+    timings: dict
+    retr: B.Retrieval | None = None
+    bank: PartBank | None = None
+    workers: Workers | None = None
+
+    def lap(self, name: str, t0: float) -> None:
+        self.timings[name] = time.perf_counter() - t0
+        log(f"{name}: {self.timings[name]:.1f} s")
+
 
 def run(args) -> dict:
     t_start = time.perf_counter()
-    n = N_QUICK if args.quick else N_FULL
-    if args.n:
-        n = args.n
+    n = args.n or (N_QUICK if args.quick else N_FULL)
     torch.manual_seed(0)
     ds = load_dataset(args.data)
     session = open_session(args.category, args.weights)
     psns = [p for p in (args.psn or session.psn_kinds) if p in session.psn_kinds]
-    test_shapes = ds.test_shapes[:n]
-    timings: dict[str, float] = {}
     result: dict = {"category": args.category, "n": int(n), "psns": psns,
                     "weights": str(args.weights), "data": str(args.data),
                     "dataset_hash": ds.meta.get("hash"), "bundle": session.manifest.get("name"),
                     "command": command_line(args)}
-
-    def lap(name: str, t0: float) -> None:
-        timings[name] = time.perf_counter() - t0
-        log(f"{name}: {timings[name]:.1f} s")
-
+    st = RunState(args, ds, session, psns, ds.test_shapes[:n], result, {})
     sections = set(args.sections.split(","))
-    retr = None
-    if {"diversity", "synthesis"} & sections:
+    suggesting = bool({"diversity", "synthesis"} & sections)
+    if suggesting:
         t0 = time.perf_counter()
-        retr = B.Retrieval(ds, session.models.autoencoder,
-                           max_per_shape=args.retrieval_pairs_per_shape)
-        lap("retrieval_index", t0)
+        st.retr = B.Retrieval(ds, session.models.autoencoder,
+                              max_per_shape=args.retrieval_pairs_per_shape)
+        st.lap("retrieval_index", t0)
     if "diversity" in sections:
         t0 = time.perf_counter()
-        bank = build_bank(ds)
-        result["thresholds"] = {"vd_cd": bank.vd_threshold, "vq_cd": bank.vq_threshold}
-        lap("part_bank", t0)
-        div = {}
-        for psn in psns:
-            t0 = time.perf_counter()
-            div[psn] = summarise_rounds(psn_rounds(session, ds, test_shapes, psn, bank),
-                                        N_SUGGESTIONS)
-            lap(f"diversity_{psn}", t0)
-        t0 = time.perf_counter()
-        div["retrieval"] = summarise_rounds(retrieval_rounds(retr, ds, test_shapes, bank),
-                                            N_SUGGESTIONS)
-        lap("diversity_retrieval", t0)
-        t0 = time.perf_counter()
-        div["test_parts"] = summarise_rounds(ground_truth_rounds(ds, test_shapes, bank),
-                                             N_SUGGESTIONS)
-        lap("diversity_test_parts", t0)
-        result["diversity"] = div
-    if "synthesis" in sections:
-        t0 = time.perf_counter()
-        ctx = synth_context(ds, test_shapes)
-        result["copy_threshold_cd"] = ctx.copy_threshold
-        lap("synthesis_context", t0)
-        syn = {}
-        for psn in psns:
-            t0 = time.perf_counter()
-            gen, failed = synth_psn(session, ds, test_shapes, psn)
-            syn[psn] = {**score_synthesis(gen, ctx), "failed": failed}
-            lap(f"synthesis_{psn}", t0)
-        t0 = time.perf_counter()
-        syn["retrieval"] = score_synthesis(synth_retrieval(retr, ds, test_shapes), ctx)
-        lap("synthesis_retrieval", t0)
-        t0 = time.perf_counter()
-        rng = np.random.default_rng(1)
-        train_pick = rng.choice(ds.train_shapes, min(n, len(ds.train_shapes)), replace=False)
-        syn["training_set"] = score_synthesis(test_points(ds, train_pick), ctx)
-        lap("synthesis_training_set", t0)
-        t0 = time.perf_counter()
-        ae, info, trained = get_shape_ae(ds, args.category, args.train_baselines,
-                                         args.baseline_seconds,
-                                         Path(args.baseline_dir) if args.baseline_dir else None)
-        if trained:  # reported apart from the evaluation's own time
-            lap("baseline_training", t0)
-            t0 = time.perf_counter()
-        meshes, empty = B.sample_shape_meshes(ae, n, seed=0)
-        gen = np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)])
-        syn["imnet_baseline"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
-                                 "training": info, "trained_in_this_run": trained}
-        lap("synthesis_imnet_baseline", t0)
-        result["synthesis"] = syn
+        st.bank = build_bank(ds)
+        result["thresholds"] = {"vd_cd": st.bank.vd_threshold, "vq_cd": st.bank.vq_threshold}
+        st.lap("part_bank", t0)
+    if suggesting:
+        st.workers = Workers(args.workers, args, session, ds, st.bank)
+        result["workers"] = args.workers
+    try:
+        if "diversity" in sections:
+            result["diversity"] = diversity_section(st)
+        if "synthesis" in sections:
+            result["synthesis"] = synthesis_section(st)
+    finally:
+        if st.workers is not None:
+            st.workers.close()
     if "placement" in sections:
         t0 = time.perf_counter()
-        result["placement"] = placement_check(session, ds, test_shapes)
-        lap("placement", t0)
+        result["placement"] = placement_check(session, ds, st.shapes)
+        st.lap("placement", t0)
     if "models" in sections:
         t0 = time.perf_counter()
         result["models"] = model_metrics(session, ds)
@@ -817,10 +881,62 @@ def run(args) -> dict:
             update_manifest(session, result["models"], result["command"],
                             ds.meta.get("hash"))
             log(f"updated {session.bundle / 'manifest.json'}")
-        lap("models", t0)
-    timings["total"] = time.perf_counter() - t_start
-    result["timings_s"] = timings
+        st.lap("models", t0)
+    st.timings["total"] = time.perf_counter() - t_start
+    result["timings_s"] = st.timings
     return result
+
+
+def diversity_section(st: RunState) -> dict:
+    div = {}
+    for psn in st.psns:
+        t0 = time.perf_counter()
+        div[psn] = summarise_rounds(st.workers.rounds(psn, st.shapes), N_SUGGESTIONS)
+        st.lap(f"diversity_{psn}", t0)
+    t0 = time.perf_counter()
+    div["retrieval"] = summarise_rounds(retrieval_rounds(st.retr, st.ds, st.shapes, st.bank),
+                                        N_SUGGESTIONS)
+    st.lap("diversity_retrieval", t0)
+    t0 = time.perf_counter()
+    div["test_parts"] = summarise_rounds(ground_truth_rounds(st.ds, st.shapes, st.bank),
+                                         N_SUGGESTIONS)
+    st.lap("diversity_test_parts", t0)
+    return div
+
+
+def synthesis_section(st: RunState) -> dict:
+    args, ds, n = st.args, st.ds, len(st.shapes)
+    t0 = time.perf_counter()
+    ctx = synth_context(ds, st.shapes)
+    st.result["copy_threshold_cd"] = ctx.copy_threshold
+    st.lap("synthesis_context", t0)
+    syn = {}
+    for psn in st.psns:
+        t0 = time.perf_counter()
+        gen, failed = stack_synthesized(st.workers.synth(psn, st.shapes))
+        syn[psn] = {**score_synthesis(gen, ctx), "failed": failed}
+        st.lap(f"synthesis_{psn}", t0)
+    t0 = time.perf_counter()
+    syn["retrieval"] = score_synthesis(synth_retrieval(st.retr, ds, st.shapes), ctx)
+    st.lap("synthesis_retrieval", t0)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(1)
+    train_pick = rng.choice(ds.train_shapes, min(n, len(ds.train_shapes)), replace=False)
+    syn["training_set"] = score_synthesis(test_points(ds, train_pick), ctx)
+    st.lap("synthesis_training_set", t0)
+    t0 = time.perf_counter()
+    ae, info, trained = get_shape_ae(ds, args.category, args.train_baselines,
+                                     args.baseline_seconds,
+                                     Path(args.baseline_dir) if args.baseline_dir else None)
+    if trained:  # reported apart from the evaluation's own time
+        st.lap("baseline_training", t0)
+        t0 = time.perf_counter()
+    meshes, empty = B.sample_shape_meshes(ae, n, seed=0)
+    gen = np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)])
+    syn["imnet_baseline"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
+                             "training": info, "trained_in_this_run": trained}
+    st.lap("synthesis_imnet_baseline", t0)
+    return syn
 
 
 def spec_view(r: dict) -> dict:
@@ -889,6 +1005,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--baseline-dir", help="where the trained whole-shape baseline is cached "
                    "(default runs/<category>/baselines)")
     p.add_argument("--retrieval-pairs-per-shape", type=int, default=None)
+    p.add_argument("--workers", type=int, default=default_workers(),
+                   help="processes playing the suggestion rounds (default: the CPU count, at "
+                   "most 4; 1 plays them in this process)")
     return p.parse_args(argv)
 
 
