@@ -70,6 +70,26 @@ def test_round_of_true_parts(ds, bank):
     assert r["sd"] == len(others)          # true parts carry distinct labels
     assert r["pq"] == len(others)          # true parts touch the seat, barely overlap it
     assert r["vq"] == len(others)          # a real test part is its own nearest real part
+    assert r["pq_detached"] == r["pq_overlap"] == r["pq_outside"] == 0
+
+
+def test_pq_failures_name_the_rule_broken(ds, bank):
+    """A back shrunk about its centre (so it floats above the seat) fails only "touching"; a
+    copy of the seat only the overlap rule; a back lifted past the shape box is "outside" (and
+    no longer touches)."""
+    s = int(ds.test_shapes[0])
+    seat = E.initial_part(ds, s)
+    back = [p for p in ds.parts_of_shape(s) if ds.label_name(p) == "back"][0]
+    q = placed_parts(ds, [back])[0]
+    shrunk = E.Placed(q.t + 0.5 * (q.verts - q.t), q.faces, q.label, 0.5 * q.s, q.t)
+    lifted = E.Placed(q.verts + [0, 0, 0.3], q.faces, q.label, q.s, q.t + [0, 0, 0.3])
+    asm = ds.placed_grids(seat)
+    r = E.score_round([q, shrunk], asm, bank, seed=0)
+    assert r["pq"] == 1 and r["pq_detached"] == 1 and r["pq_overlap"] == r["pq_outside"] == 0
+    r = E.score_round([q, lifted], asm, bank, seed=0)
+    assert r["pq"] == 1 and r["pq_outside"] == 1 and r["pq_detached"] == 1
+    r = E.score_round(placed_parts(ds, [back, seat]), asm, bank, seed=0)
+    assert r["pq"] == 1 and r["pq_overlap"] == 1 and r["pq_detached"] == 0
 
 
 def test_identical_suggestions_are_not_diverse(ds, bank):

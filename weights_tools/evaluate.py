@@ -71,6 +71,7 @@ MISPLACED_T = 0.05          # placement check: translation error > 5 % of the sh
 MISPLACED_S = 0.15          # placement check: scale error > 15 %
 BASELINE_SECONDS = 180.0
 DEFAULT_SECTIONS = "diversity,synthesis,placement"
+PQ_FAILS = ("pq_detached", "pq_overlap", "pq_outside")
 KD_WORKERS = 2              # threads per KD-tree query for the 2048-point COV/MMD matrix
 
 
@@ -221,6 +222,8 @@ def round_counts(sugg: list[Placed], grids: list[np.ndarray], sphere_cd: np.ndar
     vq = 0
     near = ndimage.binary_dilation(asm, iterations=1)
     pq = 0
+    # why a suggestion missed PQ (one can fail several rules)
+    fails = {"pq_detached": 0, "pq_overlap": 0, "pq_outside": 0}
     for s, g in zip(sugg, grids):
         pg = voxel_grid((s.verts - s.t) / s.s, s.faces)
         pts = part_frame_points(pg, rng)
@@ -229,9 +232,14 @@ def round_counts(sugg: list[Placed], grids: list[np.ndarray], sphere_cd: np.ndar
             vq += 1
         vol = int(g.sum())
         inside = bool(np.abs(s.verts).max() <= 0.5 + BOX_TOLERANCE) if len(s.verts) else False
-        if vol and (g & near).any() and (g & asm).sum() <= MAX_OVERLAP * vol and inside:
+        touch = bool(vol) and bool((g & near).any())
+        light = bool(vol) and (g & asm).sum() <= MAX_OVERLAP * vol
+        fails["pq_detached"] += not touch
+        fails["pq_overlap"] += not light
+        fails["pq_outside"] += not inside
+        if touch and light and inside:
             pq += 1
-    return {"vd": vd, "sd": sd, "vq": vq, "pq": pq}
+    return {"vd": vd, "sd": sd, "vq": vq, "pq": pq, **fails}
 
 
 def score_round(sugg: list[Placed], asm: np.ndarray, bank: PartBank, seed: int) -> dict:
@@ -264,7 +272,7 @@ def summarise_rounds(rounds: list[dict], n_sugg: int) -> dict:
         res.update(ed=float(np.mean([r["ed"] for r in ok])),
                    cd_e2=100 * float(np.mean([r["cd"] for r in ok])),
                    emd_e2=100 * float(np.mean([r["emd"] for r in ok])))
-        for key in ("vd", "sd", "vq", "pq"):
+        for key in ("vd", "sd", "vq", "pq", *PQ_FAILS):
             # An unscored (failed/empty) suggestion counts 0: the averages stay out of n_sugg.
             res[key] = float(np.mean([r.get(key, 0) for r in rounds]))
     return res
@@ -321,7 +329,7 @@ def ground_truth_rounds(ds, shapes: np.ndarray, bank: PartBank) -> list[dict]:
             sugg.append(Placed(np.asarray(v, np.float64), f, ds.label_name(q),
                                float(ds.scale[q]), np.asarray(ds.translation[q], np.float64)))
         r = score_round(sugg, ds.placed_grids(p), bank, rank)
-        for key in ("vd", "vq", "pq"):  # per-part counts; SD (distinct labels) stays as is
+        for key in ("vd", "vq", "pq", *PQ_FAILS):  # per-part counts; SD (labels) stays as is
             if key in r:
                 r[key] = r[key] * N_SUGGESTIONS / len(sugg)
         rounds.append(r)
@@ -657,6 +665,12 @@ def render_section(category: str, r: dict) -> str:
             p = PAPER_COUNTS.get(category, {}).get(k)
             L.append(f"| {k} | {_f(v.get('vd'))} | {_f(v.get('sd'))} | {_f(v.get('vq'))} | "
                      f"{_f(v.get('pq'))} | {' / '.join(map(str, p)) if p else '-'} |")
+        if any("pq_overlap" in v for v in div.values()):
+            L += ["", "Why suggestions miss PQ (per round, out of 4; one can break several "
+                  "rules):", "", "| method | not touching | overlap > "
+                  f"{MAX_OVERLAP:.0%} | outside the box |", "|---|---|---|---|"]
+            L += [f"| {k} | {_f(v.get('pq_detached'))} | {_f(v.get('pq_overlap'))} | "
+                  f"{_f(v.get('pq_outside'))} |" for k, v in div.items() if "pq_overlap" in v]
     syn = r.get("synthesis")
     if syn:
         L += ["", "### Shape synthesis (paper Table 3)", "",
