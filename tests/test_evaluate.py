@@ -12,6 +12,7 @@ import torch
 from diverse_parts.engine.models.pcn import PartAutoencoder
 from tests.meshes import cube
 from weights_tools import baselines as B
+from weights_tools import eval_report as R
 from weights_tools import evaluate as E
 from weights_tools.dataset import load_dataset, preprocess
 from weights_tools.shapes import Part, Shape
@@ -210,12 +211,12 @@ def test_report_replaces_only_its_section(tmp_path):
                                  "vq": 3, "pq": 3.6, "empty_suggestions": 0, "failed_rounds": 0},
                        "cgan": {"ed": 0.5, "cd_e2": 1.0, "emd_e2": 0.5, "vd": 1, "sd": 1,
                                 "vq": 3, "pq": 3, "empty_suggestions": 0, "failed_rounds": 0}}}
-    E.update_results(path, "chair", r)
+    R.update_results(path, "chair", r)
     text = path.read_text()
     assert "keep me" in text and "tail stays" in text and "old" not in text
     assert text.count("<!-- eval:chair:begin -->") == 1
     assert "cimle pairwise CD > cGAN's: met" in text and "cddpm pairwise CD" in text
-    E.update_results(path, "guitar", r)
+    R.update_results(path, "guitar", r)
     assert "<!-- eval:guitar:end -->" in path.read_text() and "keep me" in path.read_text()
 
 

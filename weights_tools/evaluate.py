@@ -51,6 +51,7 @@ from diverse_parts.engine.models.pcn import prepare_volume
 
 from . import baselines as B
 from . import metrics as M
+from .eval_report import update_results
 from .dataset import load_dataset, surface_samples
 
 GRID = 64
@@ -550,217 +551,6 @@ def get_shape_ae(ds, category: str, retrain: bool, seconds: float, directory: Pa
     return model, info, True
 
 
-# ---- docs/RESULTS.md section ------------------------------------------------------------------
-
-PAPER_DIVERSITY = {"mdn": (27.19, 33.87, 22.01), "cgan": (7.546, 6.762, 4.823),
-                   "cimle": (40.20, 47.33, 27.83), "cddpm": (38.12, 40.90, 22.53)}
-PAPER_COUNTS = {  # (VD, SD, VQ, PQ), human-judged
-    "chair": {"cimle": (3.11, 2.91, 2.82, 3.09), "cddpm": (3.07, 1.92, 3.70, 3.84)},  # PML chairs
-    "airplane": {"cimle": (3.11, 2.28, 2.72, 3.22), "cddpm": (2.51, 1.76, 3.10, 3.51)},
-    "guitar": {"cimle": (3.42, 1.92, 2.77, 2.95), "cddpm": (2.21, 1.49, 3.18, 3.65)},
-}
-PAPER_SYNTH = {  # (COV %, MMD x 10^3, JSD x 10^2); chair: PML chairs (our data is procedural)
-    "chair": {"IM-NET": (52, 9.241, 5.299), "PQ-NET": (49, 7.865, 3.816),
-              "cimle": (55, 7.654, 2.869), "cddpm": (53, 8.032, 3.081)},
-    "airplane": {"IM-NET": (48, 4.909, 6.147), "PQ-NET": (45, 4.889, 6.851),
-                 "cimle": (52, 5.054, 6.098), "cddpm": (54, 4.713, 5.722)},
-    "guitar": {"IM-NET": (41, 2.213, 3.178), "PQ-NET": (42, 2.022, 3.224),
-               "cimle": (53, 1.756, 2.583), "cddpm": (49, 1.829, 2.703)},
-}
-TARGET_COV = 55.0
-TARGET_PQ = 3.5
-TARGET_SD_CIMLE = 2.0
-
-
-def _f(v, fmt: str = ".2f") -> str:
-    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
-
-
-def check_targets(r: dict) -> list[str]:
-    """One line per target: met / MISSED (or not measured), with the numbers."""
-    out = []
-    div, syn = r.get("diversity", {}), r.get("synthesis", {})
-    cg = div.get("cgan", {}).get("cd_e2")
-    for k in ("cimle", "cddpm"):
-        v = div.get(k, {}).get("cd_e2")
-        if v is None or cg is None:
-            out.append(f"- {k} pairwise CD > cGAN's: not measured")
-        else:
-            out.append(f"- {k} pairwise CD > cGAN's: {'met' if v > cg else 'MISSED'} "
-                       f"({v:.2f} vs {cg:.2f})")
-    psn_div = {k: v for k, v in div.items() if k in r.get("psns", []) and "pq" in v}
-    if psn_div:
-        best = max(psn_div, key=lambda k: psn_div[k]["pq"])
-        v = psn_div[best]["pq"]
-        out.append(f"- positioning quality >= {TARGET_PQ} of 4 for the best PSN: "
-                   f"{'met' if v >= TARGET_PQ else 'MISSED'} ({best}: {v:.2f})")
-    v = div.get("cimle", {}).get("sd")
-    out.append(f"- semantic diversity >= {TARGET_SD_CIMLE} of 4 for cIMLE: " + (
-        "not measured" if v is None else f"{'met' if v >= TARGET_SD_CIMLE else 'MISSED'} ({v:.2f})"))
-    psn_syn = {k: v for k, v in syn.items() if k in r.get("psns", []) and "cov_pct" in v}
-    if psn_syn:
-        best = max(psn_syn, key=lambda k: (psn_syn[k]["cov_pct"], -psn_syn[k]["jsd_e2"]))
-        b = psn_syn[best]
-        out.append(f"- COV >= {TARGET_COV:.0f} % for the best PSN: "
-                   f"{'met' if b['cov_pct'] >= TARGET_COV else 'MISSED'} "
-                   f"({best}: {b['cov_pct']:.0f} %)")
-        ae = syn.get("imnet_baseline", {}).get("jsd_e2")
-        out.append("- JSD below the whole-shape baseline's for the best PSN: " + (
-            "not measured (no whole-shape baseline)" if ae is None else
-            f"{'met' if b['jsd_e2'] < ae else 'MISSED'} ({best}: {b['jsd_e2']:.3f} vs {ae:.3f})"))
-    return out
-
-
-def run_time(t: dict, workers: int | None = None) -> str:
-    """The evaluation's own wall time; baseline training (done once per dataset and budget,
-    then cached) is stated apart."""
-    train = t.get("baseline_training", 0.0)
-    out = (f"Evaluation time {(t['total'] - train) / 60:.1f} min on this machine "
-           f"({os.cpu_count()} CPU cores")
-    out += f", rounds played by {workers} processes)" if workers and workers > 1 else ")"
-    if train:
-        out += f", plus {train / 60:.1f} min training the whole-shape baseline in this run"
-    return out + "."
-
-
-def render_section(category: str, r: dict) -> str:
-    cmd = r.get("command", "")
-    L = [f"## Evaluation: {category}", "",
-         f"Regenerate: `{cmd}` ({r['n']} items per section; weights `{r['weights']}`, data "
-         f"`{r['data']}`, dataset hash `{str(r.get('dataset_hash'))[:12]}`). "
-         f"{run_time(r['timings_s'], r.get('workers'))}", ""]
-    div = r.get("diversity")
-    if div:
-        L += ["### Suggestion diversity (paper Table 1)", "",
-              f"{r['n']} test initial parts (first label present), 4 suggestions each, true "
-              "shape frame. ED: Euclidean distance of the 64^3 binary grids; CD (squared "
-              "distances) and EMD (exact matching on 512-point seeded subsamples, mean matched "
-              "distance) on occupied-voxel points rescaled into the unit sphere, x 10^2. "
-              "Paper numbers: its Table 1 (all datasets).", "",
-              "| method | ED | CD | EMD | paper ED | paper CD | paper EMD | empty / failed |",
-              "|---|---|---|---|---|---|---|---|"]
-        for k, v in div.items():
-            p = PAPER_DIVERSITY.get(k, (None,) * 3)
-            L.append(f"| {k} | {_f(v.get('ed'))} | {_f(v.get('cd_e2'))} | {_f(v.get('emd_e2'))} "
-                     f"| {_f(p[0])} | {_f(p[1])} | {_f(p[2])} | {v['empty_suggestions']} / "
-                     f"{v['failed_rounds']} |")
-        th = r.get("thresholds", {})
-        L += ["", "### Automatic stand-ins for the human counts (paper Table 2), out of 4", "",
-              "- VD: suggestions whose smallest CD (unit-sphere voxel points) to another "
-              f"suggestion of the round exceeds {th.get('vd_cd', float('nan')):.4g} (5th "
-              "percentile of the CD between two distinct real test parts of the same label).",
-              "- SD: distinct labels (engine classifier) among the 4.",
-              "- VQ: the decoded part (part frame, voxel points) lies within CD of some real "
-              "test part of its label no larger than the 95th percentile of the real parts' own "
-              "leave-one-out nearest-neighbour CD (" + ", ".join(
-                  f"{k} {v:.3g}" for k, v in th.get("vq_cd", {}).items()) + ").",
-              f"- PQ: the placed part touches the initial part (1 voxel at 64^3), overlaps it "
-              f"by <= {MAX_OVERLAP:.0%} of its volume and stays in [-0.5, 0.5]^3 (+1 voxel).",
-              "- Reference rows: `retrieval` (baseline) and `test_parts`: the other parts of the "
-              "same test shape at their true placement (VD/VQ/PQ rescaled to out of 4), which "
-              "shows what real data scores under the same rules.",
-              "", "| method | VD | SD | VQ | PQ | paper VD / SD / VQ / PQ (human) |",
-              "|---|---|---|---|---|---|"]
-        for k, v in div.items():
-            p = PAPER_COUNTS.get(category, {}).get(k)
-            L.append(f"| {k} | {_f(v.get('vd'))} | {_f(v.get('sd'))} | {_f(v.get('vq'))} | "
-                     f"{_f(v.get('pq'))} | {' / '.join(map(str, p)) if p else '-'} |")
-        if any("pq_overlap" in v for v in div.values()):
-            L += ["", "Why suggestions miss PQ (per round, out of 4; one can break several "
-                  "rules):", "", "| method | not touching | overlap > "
-                  f"{MAX_OVERLAP:.0%} | outside the box |", "|---|---|---|---|"]
-            L += [f"| {k} | {_f(v.get('pq_detached'))} | {_f(v.get('pq_overlap'))} | "
-                  f"{_f(v.get('pq_outside'))} |" for k, v in div.items() if "pq_overlap" in v]
-    syn = r.get("synthesis")
-    if syn:
-        L += ["", "### Shape synthesis (paper Table 3)", "",
-              f"{r['n']} shapes per method vs {r['n']} test shapes, 2048 area-weighted surface "
-              "points, every shape normalised alike (bbox centred, longest side 1). CD on "
-              "squared distances; JSD on Achlioptas' 28^3 grid in the ball of radius 0.5, base "
-              "2 as in their code; 1-NNA on 512-point subsamples. Novelty: mean CD (x 10^3, "
-              "512 points) to the nearest training shape; copies: share closer than "
-              f"{r.get('copy_threshold_cd', float('nan')):.4g} (the 5th percentile of the test "
-              "shapes' own nearest-training CD, so about 5 % for held-out real shapes).", "",
-              "| method | COV % | MMD x10^3 | JSD x10^2 | 1-NNA % | novelty NN x10^3 | copies % "
-              "| paper COV / MMD / JSD |", "|---|---|---|---|---|---|---|---|"]
-        paper = PAPER_SYNTH.get(category, {})
-        for k, v in syn.items():
-            p = paper.get(k) or (paper.get("IM-NET") if k == "imnet_baseline" else None)
-            tag = " (IM-NET)" if k == "imnet_baseline" and p else ""
-            L.append(f"| {k} | {_f(v.get('cov_pct'), '.0f')} | {_f(v.get('mmd_e3'), '.3f')} | "
-                     f"{_f(v.get('jsd_e2'), '.3f')} | {_f(v.get('nna_pct'), '.0f')} | "
-                     f"{_f(v.get('novelty_mean_nn_e3'), '.3f')} | {_f(v.get('copy_pct'), '.0f')}"
-                     f" | {' / '.join(map(str, p)) + tag if p else '-'} |")
-        ae = syn.get("imnet_baseline", {}).get("training")
-        if ae:
-            latent = ("then an IM-NET-style latent GAN (WGAN-GP; MLP generator and critic) "
-                      f"on its frozen training latents, {ae['gan_steps']} generator steps "
-                      f"({ae['gan_seconds']:.0f} s)" if "gan_steps" in ae else
-                      "with a Gaussian latent model (not IM-NET's latent GAN)")
-            L += ["", f"Whole-shape baseline: 32^3 voxel AE trained {ae['epochs']} epochs "
-                  f"({ae.get('ae_seconds', ae['seconds']):.0f} s, train IoU "
-                  f"{ae['train_iou']:.2f}), {latent}; retrieval: nearest training "
-                  "assembly context in the encoder's y, its part at its true placement."]
-    pl = r.get("placement")
-    if pl:
-        L += ["", "### Placement check on test reconstructions", "",
-              f"{pl['shapes']} test shapes ({pl['parts']} parts); each part placed from the AE "
-              f"reconstruction of its normalised grid; misplaced: translation error > "
-              f"{MISPLACED_T} (shape extent 1) or scale error > {MISPLACED_S:.0%}. Paper: 29 / "
-              "100 ShapeNet chairs, 27 / 100 airplanes, 0 PML chairs / guitars (visual).", "",
-              "| head | shapes misplaced | parts misplaced | mean t error | mean scale error |",
-              "|---|---|---|---|---|"]
-        for k, v in pl["heads"].items():
-            L.append(f"| {k} | {v['shapes_misplaced']} / {pl['shapes']} | "
-                     f"{v['parts_misplaced']} / {pl['parts']} | {v['t_err_mean']:.4f} | "
-                     f"{v['s_err_mean']:.1%} |")
-    mm = r.get("models")
-    if mm:
-        man = mm.get("manifest", {})
-        L += ["", "### Model metrics on the test split (issue 4)", "",
-              f"{mm['n_test_parts']} test parts, each placed given the rest of its shape; the heads "
-              "see the PCN reconstruction; placed IoU = that reconstruction resampled by the "
-              "predicted (s, t) vs the ground-truth placed part. Ceilings: the ground-truth part "
-              "at its ground-truth placement, and the reconstruction at the ground-truth "
-              "placement.", "",
-              "| metric | assembly-aware | geometry-only | bundle manifest |",
-              "|---|---|---|---|",
-              f"| PCN IoU (32^3) | {mm['pcn_iou']:.3f} | | {_f(man.get('pcn_iou'), '.3f')} |",
-              f"| translation error (extent 1) | {mm['placement_translation_error']:.4f} | "
-              f"{mm['geometry_only_placement_translation_error']:.4f} | "
-              f"{_f(man.get('placement_translation_error'), '.4f')} |",
-              f"| median scale error | {mm['placement_scale_error']:.1%} | "
-              f"{mm['geometry_only_placement_scale_error']:.1%} | "
-              f"{_f(man.get('placement_scale_error'), '.3f')} |",
-              f"| placed IoU at 64^3 | {mm['placed_iou']:.3f} | "
-              f"{mm['geometry_only_placed_iou']:.3f} | {_f(man.get('placed_iou'), '.3f')} |",
-              f"| placed IoU at 32^3 | {mm['placed_iou_32']:.3f} | "
-              f"{mm['geometry_only_placed_iou_32']:.3f} | {_f(man.get('placed_iou_32'), '.3f')} |",
-              f"| implicit decoder IoU (64^3, training stage) | | | "
-              f"{_f(man.get('decoder_iou'), '.3f')} |",
-              f"| ceiling: GT part, GT placement (64^3) | {mm['placed_iou_ceiling']:.3f} | | |",
-              f"| ceiling: reconstruction, GT placement (64^3) | "
-              f"{mm['placed_iou_gt_placement']:.3f} | | |"]
-    if any(k in r for k in ("diversity", "synthesis", "placement")):
-        L += ["", "### Targets", ""] + check_targets(r)
-    t = r["timings_s"]
-    L += ["", "Timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in t.items())]
-    return "\n".join(L) + "\n"
-
-
-def update_results(path: Path, category: str, r: dict) -> None:
-    """Replace only the text between this category's markers (appended if absent)."""
-    begin, end = f"<!-- eval:{category}:begin -->", f"<!-- eval:{category}:end -->"
-    text = path.read_text() if path.is_file() else "# Results\n"
-    block = f"{begin}\n{render_section(category, r)}{end}"
-    if begin in text and end in text:
-        head, rest = text.split(begin, 1)
-        text = head + block + rest.split(end, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + block + "\n"
-    path.write_text(text)
-
-
 # ---- worker processes -------------------------------------------------------------------------
 # A suggestion round is half single-threaded numpy/scipy (voxelizing, marching cubes, snapping,
 # scoring): two processes with one torch thread each keep both cores busy where one process with
@@ -860,6 +650,8 @@ def run(args) -> dict:
                     "weights": str(args.weights), "data": str(args.data),
                     "dataset_hash": ds.meta.get("hash"), "bundle": session.manifest.get("name"),
                     "command": command_line(args)}
+    result["rules"] = {"max_overlap": MAX_OVERLAP, "box_tolerance": BOX_TOLERANCE,
+                       "misplaced_translation": MISPLACED_T, "misplaced_scale": MISPLACED_S}
     st = RunState(args, ds, session, psns, ds.test_shapes[:n], result, {})
     sections = set(args.sections.split(","))
     suggesting = bool({"diversity", "synthesis"} & sections)
