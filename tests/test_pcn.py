@@ -1,4 +1,6 @@
 """PCN, frames and implicit decoder on toy data (tiny models, a few seconds each)."""
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -244,3 +246,33 @@ def test_pipeline_pcn_decoder_export_on_toy_data(tmp_path):
         loc_cfg=LocalizerConfig(channels=(4, 4, 8, 8), hidden=(16,), latent_dim=16),
         tcfg=PCNTrainConfig(epochs=2, batch_size=12), eval_every=0, progress=False)
     assert m2 == m
+
+
+def test_refine_placement_trains_only_the_heads(tmp_path):
+    """The placement stage starts from the pcn checkpoint, changes the localisers and nothing
+    of the autoencoder (its reconstruction IoU is unchanged), and resumes to the same result."""
+    from diverse_parts.engine import weights
+    from diverse_parts.engine.models.config import PCNTrainConfig
+    from weights_tools import train_pcn
+
+    data = train_pcn.prepare_data(_ToyDataset())
+    with pytest.raises(SystemExit, match="pcn stage first"):
+        train_pcn.refine_placement(tmp_path, data, epochs=1, progress=False)
+    m = train_pcn.train_pcn(
+        tmp_path, data, ae_cfg=AutoencoderConfig(channels=(4, 8, 8, 16), latent_dim=16),
+        loc_cfg=LocalizerConfig(channels=(4, 4, 8, 8), hidden=(16,), latent_dim=16),
+        tcfg=PCNTrainConfig(epochs=2, batch_size=12), eval_every=0, progress=False)
+    w = tmp_path / "weights"
+    before = {n: (w / f"{n}.safetensors").read_bytes()
+              for n in ("pcn", "localizer", "localizer_geometry_only")}
+    r = train_pcn.refine_placement(tmp_path, data, epochs=2, lr_factor=0.5, progress=False)
+    assert (w / "pcn.safetensors").read_bytes() == before["pcn"]
+    assert (w / "localizer.safetensors").read_bytes() != before["localizer"]
+    assert (w / "localizer_geometry_only.safetensors").read_bytes() != \
+        before["localizer_geometry_only"]
+    assert r["pcn_iou"] == pytest.approx(m["pcn_iou"], abs=1e-6)
+    assert weights.load_module(w, "localizer").cfg.assembly_aware
+    logged = [json.loads(line) for line in (tmp_path / "logs" / "placement.jsonl").open()]
+    assert [e["epoch"] for e in logged] == [0, 1, 2] and "test" in logged[-1]
+    assert train_pcn.refine_placement(tmp_path, data, epochs=2, lr_factor=0.5,
+                                      progress=False) == r

@@ -1,8 +1,8 @@
 """``python -m weights_tools train``: train one category's models stage by stage.
 
     python -m weights_tools train --category chair --data data/chair --out runs/chair \
-        --stage pcn|decoder|psn|all --psn mdn,cgan,cimle,cddpm --device cpu --epochs-scale 1 \
-        --seed 0
+        --stage pcn|decoder|psn|prior|placement|all --psn mdn,cgan,cimle,cddpm --device cpu \
+        --epochs-scale 1 --seed 0
 
 Stages write their final weights to ``<out>/weights`` (engine.weights format), resumable
 checkpoints to ``<out>/ckpt``, epoch logs to ``<out>/logs/*.jsonl``, test metrics to
@@ -20,7 +20,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-STAGES = ("pcn", "decoder", "psn", "prior")
+STAGES = ("pcn", "decoder", "psn", "prior")  # what --stage all runs, in this order
+# Optional: more localiser-only epochs at a lower rate on a trained pcn stage (train_pcn's
+# refine_placement); it leaves the autoencoder alone, so later stages need not re-run.
+EXTRA_STAGES = ("placement",)
 
 
 def seed_everything(seed: int) -> None:
@@ -61,13 +64,16 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
     for stage in stages:
         seed_everything(seed)
         t0 = time.time()
-        if stage in ("pcn", "decoder") and data is None:
+        if stage in ("pcn", "decoder", "placement") and data is None:
             t1 = time.time()
             data = train_pcn.prepare_data(ds)
             print(f"[data] {data.part32.shape[0]} parts ({len(data.train)} train, "
                   f"{len(data.test)} test) prepared in {time.time() - t1:.1f} s")
         if stage == "pcn":
             results[stage] = train_pcn.train_pcn(out, data, device, seed, epochs_scale)
+        elif stage == "placement":
+            results[stage] = train_pcn.refine_placement(
+                out, data, device, seed, epochs=max(1, round(10 * epochs_scale)))
         elif stage == "decoder":
             try:
                 samples = (train_pcn._get(ds, "parts", "sample_points"),
@@ -103,7 +109,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--category", required=True)
     ap.add_argument("--data", required=True, help="dataset directory (weights_tools.dataset)")
     ap.add_argument("--out", required=True, help="run directory, e.g. runs/chair")
-    ap.add_argument("--stage", default="all", choices=STAGES + ("all",))
+    ap.add_argument("--stage", default="all", choices=STAGES + EXTRA_STAGES + ("all",))
     ap.add_argument("--psn", default="mdn,cgan,cimle,cddpm")
     ap.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     ap.add_argument("--epochs-scale", type=float, default=1.0)

@@ -14,7 +14,8 @@ ground-truth part volume — early reconstructions are blobs that carry no place
 localisers would otherwise learn only the mean placement. Afterwards they see the (detached)
 decoded volume, which is what they get at suggestion time (a volume decoded from a PSN latent).
 The last ``loc_only_frac`` of the epochs freezes the autoencoder and trains only the localisers
-on its final reconstructions (the paper's "STN only" phase).
+on its final reconstructions (the paper's "STN only" phase). The optional ``placement`` stage
+(``refine_placement``) continues that phase at a lower learning rate.
 """
 from __future__ import annotations
 
@@ -277,6 +278,42 @@ def evaluate_pcn(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, device
     return evaluate_placement(ae, loc_aware, loc_geo, data, idx, device, bs)
 
 
+def _pcn_step(ae, loc_geo, loc_aw, opts: dict, data: PartData, i: np.ndarray,
+              subset_rng: np.random.Generator, device, tcfg: PCNTrainConfig, joint: bool,
+              teacher: bool) -> dict:
+    """One optimisation step on batch ``i``; ``joint=False`` trains the localisers only."""
+    vol = data.part32[i].float().to(device)
+    placed_gt = data.placed32[i].float().to(device)
+    s, t = data.scale[i].to(device), data.translation[i].to(device)
+    # y in eval mode (running BN stats), exactly as it is computed at suggestion time;
+    # detached: the localisation loss does not reshape the shared encoder.
+    ae.eval()
+    with torch.no_grad():
+        asm = assembly_volumes(data, i, subset_rng).to(device)
+        y = ae.encode(asm)
+    ae.train(joint)
+    loc_geo.train()
+    loc_aw.train()
+    with torch.set_grad_enabled(joint):
+        logits, _ = ae(vol)
+    loc_in = vol if teacher else torch.sigmoid(logits).detach()
+    lg = pcn_losses(logits, vol, placed_gt, *loc_geo(loc_in), s, t, tcfg.recon_loss,
+                    tcfg.iou_weight)
+    la = pcn_losses(logits, vol, placed_gt, *loc_aw(loc_in, y, asm), s, t,
+                    tcfg.recon_loss, tcfg.iou_weight)
+    loss = lg["recon"] + sum(lg[k] + la[k] for k in ("placed", "scale", "translation"))
+    for o in opts.values():
+        o.zero_grad(set_to_none=True)
+    loss.backward()
+    if joint:
+        opts["ae"].step()
+    opts["geo"].step()
+    opts["aw"].step()
+    return {"loss": loss.item(), "recon": lg["recon"].item(),
+            "geo_t": lg["translation"].item(), "aw_t": la["translation"].item(),
+            "geo_s": lg["scale"].item(), "aw_s": la["scale"].item()}
+
+
 def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: int = 0,
               epochs_scale: float = 1.0, ae_cfg: AutoencoderConfig | None = None,
               loc_cfg: LocalizerConfig | None = None, tcfg: PCNTrainConfig | None = None,
@@ -336,36 +373,8 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
         for i in bar:
             if len(i) < 2:
                 continue  # batch norm needs two samples
-            vol = data.part32[i].float().to(device)
-            placed_gt = data.placed32[i].float().to(device)
-            s, t = data.scale[i].to(device), data.translation[i].to(device)
-            # y in eval mode (running BN stats), exactly as it is computed at suggestion time;
-            # detached: the localisation loss does not reshape the shared encoder.
-            ae.eval()
-            with torch.no_grad():
-                asm = assembly_volumes(data, i, subset_rng).to(device)
-                y = ae.encode(asm)
-            ae.train(joint)
-            loc_geo.train()
-            loc_aw.train()
-            with torch.set_grad_enabled(joint):
-                logits, _ = ae(vol)
-            loc_in = vol if teacher else torch.sigmoid(logits).detach()
-            lg = pcn_losses(logits, vol, placed_gt, *loc_geo(loc_in), s, t, tcfg.recon_loss,
-                            tcfg.iou_weight)
-            la = pcn_losses(logits, vol, placed_gt, *loc_aw(loc_in, y, asm), s, t,
-                            tcfg.recon_loss, tcfg.iou_weight)
-            loss = lg["recon"] + sum(lg[k] + la[k] for k in ("placed", "scale", "translation"))
-            for o in opts.values():
-                o.zero_grad(set_to_none=True)
-            loss.backward()
-            if joint:
-                opts["ae"].step()
-            opts["geo"].step()
-            opts["aw"].step()
-            rec = {"loss": loss.item(), "recon": lg["recon"].item(),
-                   "geo_t": lg["translation"].item(), "aw_t": la["translation"].item(),
-                   "geo_s": lg["scale"].item(), "aw_s": la["scale"].item()}
+            rec = _pcn_step(ae, loc_geo, loc_aw, opts, data, i, subset_rng, device, tcfg,
+                            joint, teacher)
             for k, v in rec.items():
                 sums[k] = sums.get(k, 0.0) + v * len(i)
             if progress:
@@ -390,6 +399,87 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
     weights.save_module(wdir, "localizer", loc_aw.cpu(), aw_cfg, {"train": full_cfg})
     weights.save_module(wdir, "localizer_geometry_only", loc_geo.cpu(), geo_cfg,
                         {"train": full_cfg})
+    _update_metrics(run_dir, "pcn", metrics)
+    return metrics
+
+
+# ----------------------------------------------------------------------------- placement stage
+def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", seed: int = 0,
+                     epochs: int = 10, lr_factor: float = 0.1, progress: bool = True) -> dict:
+    """Localiser-only epochs on a trained PCN stage (its checkpoint), at ``lr_factor`` of the
+    PCN learning rate, cosine to zero. The PCN stage's own localiser-only phase restarts at the
+    full rate and leaves the heads noisy (measured on chairs at 3x epochs: translation error
+    0.0164 when the joint phase ends, 0.026 two epochs into the restart, 0.0172 at its end).
+    The autoencoder is untouched, so the decoder and PSN stages need not be re-run."""
+    run_dir = Path(run_dir)
+    src = run_dir / "ckpt" / "pcn.pt"
+    if not src.is_file():
+        raise SystemExit(f"{src}: run the pcn stage first")
+    pcn_state = torch.load(src, weights_only=True, map_location="cpu")
+    full_cfg = json.loads(pcn_state["config"])
+    ae_cfg = AutoencoderConfig.from_dict(full_cfg["ae"])
+    loc_cfg = LocalizerConfig.from_dict(full_cfg["loc"])
+    tcfg = PCNTrainConfig.from_dict(full_cfg["train"])
+    geo_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": False})
+    aw_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": True,
+                                        "assembly_convs": True})
+    torch.manual_seed(seed)
+    ae, loc_geo, loc_aw = (PartAutoencoder(ae_cfg).to(device), Localizer(geo_cfg).to(device),
+                           Localizer(aw_cfg).to(device))
+    ae.load_state_dict(pcn_state["ae"])
+    opts = {"geo": torch.optim.Adam(loc_geo.parameters(), tcfg.lr_loc * lr_factor),
+            "aw": torch.optim.Adam(loc_aw.parameters(), tcfg.lr_loc * lr_factor)}
+    stage_cfg = {"pcn": full_cfg, "pcn_epoch": int(pcn_state["epoch"]), "epochs": epochs,
+                 "lr_factor": lr_factor, "seed": seed}
+    ckpt_path = run_dir / "ckpt" / "placement.pt"
+    state = _load_ckpt(ckpt_path, stage_cfg)
+    start = 0
+    if state is not None:
+        loc_geo.load_state_dict(state["geo"])
+        loc_aw.load_state_dict(state["aw"])
+        for k, o in opts.items():
+            o.load_state_dict(state["opt_" + k])
+        start = int(state["epoch"])
+        print(f"[placement] resuming at epoch {start}/{epochs}")
+    else:
+        loc_geo.load_state_dict(pcn_state["geo"])
+        loc_aw.load_state_dict(pcn_state["aw"])
+    log = JsonlLog(run_dir / "logs" / "placement.jsonl")
+    if start == 0:
+        log.write(epoch=0, test=evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device))
+    for epoch in range(start, epochs):
+        t0 = time.time()
+        f = 0.5 * (1 + math.cos(math.pi * epoch / epochs))
+        for o in opts.values():
+            o.param_groups[0]["lr"] = tcfg.lr_loc * lr_factor * f
+        sums: dict[str, float] = {}
+        subset_rng = np.random.default_rng([seed, 1000 + epoch])
+        batches = _batches(data.train, tcfg.batch_size, seed, 1000 + epoch)
+        bar = tqdm(batches, desc=f"placement {epoch + 1}/{epochs}", leave=False,
+                   disable=not progress)
+        for i in bar:
+            if len(i) < 2:
+                continue
+            rec = _pcn_step(ae, loc_geo, loc_aw, opts, data, i, subset_rng, device, tcfg,
+                            False, False)
+            for k, v in rec.items():
+                sums[k] = sums.get(k, 0.0) + v * len(i)
+        entry = {"epoch": epoch + 1, "seconds": time.time() - t0,
+                 **{k: v / max(1, len(data.train)) for k, v in sums.items()}}
+        if epoch + 1 == epochs:
+            entry["test"] = evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device)
+        log.write(**entry)
+        if progress:
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
+                              for k, v in entry.items()}), flush=True)
+        _save_ckpt(ckpt_path, {"epoch": epoch + 1, "config": json.dumps(stage_cfg, sort_keys=True),
+                               "geo": loc_geo.state_dict(), "aw": loc_aw.state_dict(),
+                               **{"opt_" + k: o.state_dict() for k, o in opts.items()}})
+    metrics = evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device)
+    wdir = run_dir / "weights"
+    extra = {"train": full_cfg, "placement": stage_cfg}
+    weights.save_module(wdir, "localizer", loc_aw.cpu(), aw_cfg, extra)
+    weights.save_module(wdir, "localizer_geometry_only", loc_geo.cpu(), geo_cfg, extra)
     _update_metrics(run_dir, "pcn", metrics)
     return metrics
 
