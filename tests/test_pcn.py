@@ -273,6 +273,6 @@ def test_refine_placement_trains_only_the_heads(tmp_path):
     assert r["pcn_iou"] == pytest.approx(m["pcn_iou"], abs=1e-6)
     assert weights.load_module(w, "localizer").cfg.assembly_aware
     logged = [json.loads(line) for line in (tmp_path / "logs" / "placement.jsonl").open()]
-    assert [e["epoch"] for e in logged] == [0, 1, 2] and "test" in logged[-1]
+    assert [e["epoch"] for e in logged] == [0, 1, 2, 2] and "test" in logged[-1]
     assert train_pcn.refine_placement(tmp_path, data, epochs=2, lr_factor=0.5,
                                       progress=False) == r

@@ -466,8 +466,6 @@ def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", s
                 sums[k] = sums.get(k, 0.0) + v * len(i)
         entry = {"epoch": epoch + 1, "seconds": time.time() - t0,
                  **{k: v / max(1, len(data.train)) for k, v in sums.items()}}
-        if epoch + 1 == epochs:
-            entry["test"] = evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device)
         log.write(**entry)
         if progress:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
@@ -476,6 +474,7 @@ def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", s
                                "geo": loc_geo.state_dict(), "aw": loc_aw.state_dict(),
                                **{"opt_" + k: o.state_dict() for k, o in opts.items()}})
     metrics = evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device)
+    log.write(epoch=epochs, test=metrics)
     wdir = run_dir / "weights"
     extra = {"train": full_cfg, "placement": stage_cfg}
     weights.save_module(wdir, "localizer", loc_aw.cpu(), aw_cfg, extra)
