@@ -68,12 +68,15 @@ def test_suggestions_snap_onto_the_seat_and_can_be_told_not_to():
     v, f = cube(size=1.0)
     seat = PartMesh(v * (0.45, 0.42, 0.07) + (0.0, 0.0, -0.02), f, name="seat")
     on, off = Session("chair"), Session("chair", filters=FilterConfig(snap_voxels=0))
-    moved_any = False
-    for seed in range(8):  # better-placed weights need the snap less often
-        if moved_any and seed >= 3:
+    moved_any, rounds = False, 0
+    # Better-placed weights need the snap less often (the v4 chair cIMLE: one seed in 12), so
+    # look over PSNs and seeds until a suggestion was moved; every round checks the invariants.
+    for model, seed in [(m, s) for m in ("mdn", "cimle", "cddpm") for s in range(8)]:
+        if moved_any and rounds >= 3:
             break
-        a = on.suggest(Assembly([seat]), n=4, model="cimle", seed=seed)
-        b = off.suggest(Assembly([seat]), n=4, model="cimle", seed=seed)
+        rounds += 1
+        a = on.suggest(Assembly([seat]), n=4, model=model, seed=seed)
+        b = off.suggest(Assembly([seat]), n=4, model=model, seed=seed)
         assert all(s.scores["snap"] == 0 for s in b.suggestions)
         plain = {y.latent.tobytes(): y for y in b.suggestions}
         for x in a.suggestions:
