@@ -214,6 +214,20 @@ def _load_ckpt(path: Path, config: dict) -> dict | None:
     return state
 
 
+def _resume(state: dict | None, modules: dict, opts: dict, stage: str, epochs: int) -> int:
+    """Load a checkpoint's modules and optimisers (same keys as saved); returns the epoch to
+    start at (0 without a checkpoint)."""
+    if state is None:
+        return 0
+    for k, m in modules.items():
+        m.load_state_dict(state[k])
+    for k, o in opts.items():
+        o.load_state_dict(state["opt_" + k])
+    start = int(state["epoch"])
+    print(f"[{stage}] resuming at epoch {start}/{epochs}")
+    return start
+
+
 def _batches(idx: np.ndarray, bs: int, seed: int, epoch: int) -> list[np.ndarray]:
     rng = np.random.default_rng([seed, epoch])
     perm = idx[rng.permutation(len(idx))]
@@ -341,16 +355,8 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
                 "epochs": epochs, "seed": seed, "n_train": int(len(data.train))}
     ckpt_path = run_dir / "ckpt" / "pcn.pt"
     log = JsonlLog(run_dir / "logs" / "pcn.jsonl")
-    start = 0
-    state = _load_ckpt(ckpt_path, full_cfg)
-    if state is not None:
-        ae.load_state_dict(state["ae"])
-        loc_geo.load_state_dict(state["geo"])
-        loc_aw.load_state_dict(state["aw"])
-        for k, o in opts.items():
-            o.load_state_dict(state["opt_" + k])
-        start = int(state["epoch"])
-        print(f"[pcn] resuming at epoch {start}/{epochs}")
+    start = _resume(_load_ckpt(ckpt_path, full_cfg), {"ae": ae, "geo": loc_geo, "aw": loc_aw},
+                    opts, "pcn", epochs)
 
     def lr_factor(e: int) -> float:  # cosine decay within each phase
         if e < e_joint:
@@ -432,16 +438,9 @@ def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", s
     stage_cfg = {"pcn": full_cfg, "pcn_epoch": int(pcn_state["epoch"]), "epochs": epochs,
                  "lr_factor": lr_factor, "seed": seed}
     ckpt_path = run_dir / "ckpt" / "placement.pt"
-    state = _load_ckpt(ckpt_path, stage_cfg)
-    start = 0
-    if state is not None:
-        loc_geo.load_state_dict(state["geo"])
-        loc_aw.load_state_dict(state["aw"])
-        for k, o in opts.items():
-            o.load_state_dict(state["opt_" + k])
-        start = int(state["epoch"])
-        print(f"[placement] resuming at epoch {start}/{epochs}")
-    else:
+    start = _resume(_load_ckpt(ckpt_path, stage_cfg), {"geo": loc_geo, "aw": loc_aw}, opts,
+                    "placement", epochs)
+    if start == 0:  # fresh: the heads as the pcn stage left them
         loc_geo.load_state_dict(pcn_state["geo"])
         loc_aw.load_state_dict(pcn_state["aw"])
     log = JsonlLog(run_dir / "logs" / "placement.jsonl")
