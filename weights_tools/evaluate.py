@@ -597,10 +597,10 @@ class Workers:
         if self.pool is None:
             return local(self.session, self.ds, shapes, psn)
         ranks = list(range(len(shapes)))
-        chunks = [ranks[w::self.n] for w in range(self.n)]
-        futs = [self.pool.submit(fn, psn, c, [int(shapes[r]) for r in c]) for c in chunks if c]
+        chunks = [c for c in (ranks[w::self.n] for w in range(self.n)) if c]
+        futs = [self.pool.submit(fn, psn, c, [int(shapes[r]) for r in c]) for c in chunks]
         out: list = [None] * len(shapes)
-        for c, f in zip([c for c in chunks if c], futs):
+        for c, f in zip(chunks, futs):
             for r, v in zip(c, f.result()):
                 out[r] = v
         return out

@@ -214,6 +214,14 @@ def _load_ckpt(path: Path, config: dict) -> dict | None:
     return state
 
 
+def _head_configs(loc_cfg: LocalizerConfig) -> tuple[LocalizerConfig, LocalizerConfig]:
+    """(geometry-only head, assembly-aware head with its own conv stack on the assembly)."""
+    geo = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": False})
+    aw = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": True,
+                                    "assembly_convs": True})
+    return geo, aw
+
+
 def _resume(state: dict | None, modules: dict, opts: dict, stage: str, epochs: int) -> int:
     """Load a checkpoint's modules and optimisers (same keys as saved); returns the epoch to
     start at (0 without a checkpoint)."""
@@ -338,9 +346,7 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
     loc_cfg = loc_cfg or LocalizerConfig(res=RES, latent_dim=ae_cfg.latent_dim)
     tcfg = tcfg or PCNTrainConfig()
     epochs = max(1, int(round(tcfg.epochs * epochs_scale)))
-    geo_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": False})
-    aw_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": True,
-                                        "assembly_convs": True})
+    geo_cfg, aw_cfg = _head_configs(loc_cfg)
     torch.manual_seed(seed)
     ae = PartAutoencoder(ae_cfg).to(device)
     loc_geo = Localizer(geo_cfg).to(device)
@@ -426,9 +432,7 @@ def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", s
     ae_cfg = AutoencoderConfig.from_dict(full_cfg["ae"])
     loc_cfg = LocalizerConfig.from_dict(full_cfg["loc"])
     tcfg = PCNTrainConfig.from_dict(full_cfg["train"])
-    geo_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": False})
-    aw_cfg = LocalizerConfig.from_dict({**loc_cfg.to_dict(), "assembly_aware": True,
-                                        "assembly_convs": True})
+    geo_cfg, aw_cfg = _head_configs(loc_cfg)
     torch.manual_seed(seed)
     ae, loc_geo, loc_aw = (PartAutoencoder(ae_cfg).to(device), Localizer(geo_cfg).to(device),
                            Localizer(aw_cfg).to(device))
@@ -440,11 +444,10 @@ def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", s
     ckpt_path = run_dir / "ckpt" / "placement.pt"
     start = _resume(_load_ckpt(ckpt_path, stage_cfg), {"geo": loc_geo, "aw": loc_aw}, opts,
                     "placement", epochs)
+    log = JsonlLog(run_dir / "logs" / "placement.jsonl")
     if start == 0:  # fresh: the heads as the pcn stage left them
         loc_geo.load_state_dict(pcn_state["geo"])
         loc_aw.load_state_dict(pcn_state["aw"])
-    log = JsonlLog(run_dir / "logs" / "placement.jsonl")
-    if start == 0:
         log.write(epoch=0, test=evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device))
     for epoch in range(start, epochs):
         t0 = time.time()
