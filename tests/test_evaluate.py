@@ -258,6 +258,8 @@ def test_cli_on_three_shapes(tmp_path):
     mm = r["details"]["models"]
     assert 0 < mm["placed_iou"] <= mm["placed_iou_ceiling"] + 0.05 and mm["pcn_iou"] > 0.3
     assert mm["placement_translation_error"] < mm["geometry_only_placement_translation_error"]
+    # the decoder is scored on every test part, and recovers these procedural parts' shape
+    assert mm["decoder_iou_parts"] == mm["n_test_parts"] and 0.3 < mm["decoder_iou"] <= 1.0
     assert r["details"]["synthesis"]["imnet_baseline"]["trained_in_this_run"] is True
     # the baseline is trained once per dataset and budget, then reused; another budget retrains
     ds3 = load_dataset(data)

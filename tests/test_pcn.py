@@ -156,6 +156,33 @@ def test_implicit_decoder_voxel_prior_matches_concat():
         dec(pts, z)
 
 
+def test_implicit_decoder_prior_stencil_samples_the_neighbours():
+    from diverse_parts.engine.frames import grid_centres, sample_volume
+
+    torch.manual_seed(0)
+    dec = ImplicitDecoder(ImplicitConfig(latent_dim=16, hidden=(32, 16), voxel_prior=True,
+                                         prior_stencil=1))
+    assert dec.n_point == 3 + 27 and dec.layers[0].in_features == 3 + 27 + 16
+    vox = torch.rand(1, 1, 8, 8, 8)
+    # at a voxel centre well inside, the 27 samples are exactly the 3x3x3 block around it
+    centre = grid_centres(8)[None, [(3 * 8 + 4) * 8 + 5]]  # voxel (3, 4, 5)
+    got = dec.sample_prior(vox, centre)[0, 0]
+    assert torch.allclose(got, vox[0, 0, 2:5, 3:6, 4:7].reshape(-1), atol=1e-6)
+    # the stencil's middle sample is the single-sample prior, at any point
+    pts = torch.rand(2, 40, 3) - 0.5
+    vox2 = torch.rand(2, 1, 8, 8, 8)
+    assert torch.allclose(dec.sample_prior(vox2, pts)[..., 13], sample_volume(vox2, pts),
+                          atol=1e-6)
+    # the batched training path and the one-part inference path agree
+    z = torch.rand(1, 16)
+    with torch.no_grad():
+        one = dec.forward_terms(pts[:1], dec.latent_terms(z), vox2[:1])
+    assert torch.allclose(one, dec(pts[:1].expand(2, -1, -1), z.expand(2, -1),
+                                   vox2[:1].expand(2, -1, -1, -1, -1))[0].detach(), atol=1e-5)
+    with pytest.raises(ValueError, match="needs voxel_prior"):
+        ImplicitDecoder(ImplicitConfig(prior_stencil=1))
+
+
 def test_sample_volume_hits_voxel_centres():
     from diverse_parts.engine.frames import grid_centres, sample_volume
 

@@ -198,8 +198,8 @@ def render_section(category: str, r: dict) -> str:
               f"{mm['geometry_only_placed_iou']:.3f} | {_f(man.get('placed_iou'), '.3f')} |",
               f"| placed IoU at 32^3 | {mm['placed_iou_32']:.3f} | "
               f"{mm['geometry_only_placed_iou_32']:.3f} | {_f(man.get('placed_iou_32'), '.3f')} |",
-              f"| implicit decoder IoU (64^3, training stage) | | | "
-              f"{_f(man.get('decoder_iou'), '.3f')} |",
+              f"| implicit decoder IoU (64^3, {mm['decoder_iou_parts']} test parts) | "
+              f"{mm['decoder_iou']:.3f} | | {_f(man.get('decoder_iou'), '.3f')} |",
               f"| ceiling: GT part, GT placement (64^3) | {mm['placed_iou_ceiling']:.3f} | | |",
               f"| ceiling: reconstruction, GT placement (64^3) | "
               f"{mm['placed_iou_gt_placement']:.3f} | | |"]

@@ -473,29 +473,35 @@ def placement_check(session, ds, shapes: np.ndarray) -> dict:
 
 def model_metrics(session, ds) -> dict:
     """Issue 4's test-split figures re-measured on a bundle (what training records in the
-    manifest): PCN IoU and both heads' placement at 64^3 and 32^3, with the ceilings."""
-    from .train_pcn import evaluate_placement, prepare_data
+    manifest): PCN IoU and both heads' placement at 64^3 and 32^3, with the ceilings, and the
+    implicit decoder's 64^3 IoU on every test part (training measures it on a sample of 32)."""
+    from .train_pcn import (_part_latents, _voxel_priors, evaluate_decoder, evaluate_placement,
+                            prepare_data)
 
     data = prepare_data(ds)
     aware = load_aware_localizer(session)
     if aware is None:
         raise engine_weights.WeightsError(f"{session.bundle}: no assembly-aware localiser")
-    out = evaluate_placement(session.models.autoencoder, aware, session.models.localizer_geometry,
-                             data, data.test, "cpu")
+    ae, dec = session.models.autoencoder, session.models.decoder
+    out = evaluate_placement(ae, aware, session.models.localizer_geometry, data, data.test, "cpu")
+    z = _part_latents(ae, data, "cpu")
+    priors = _voxel_priors(ae, z, "cpu") if dec.cfg.voxel_prior else None
+    out["decoder_iou"] = evaluate_decoder(dec, z, data, data.test, "cpu", priors=priors)
+    out["decoder_iou_parts"] = int(len(data.test))
     out["manifest"] = {k: v for k, v in session.manifest.get("metrics", {}).items()
                        if isinstance(v, (int, float))}
     return out
 
 
-PLACEMENT_KEYS = ("pcn_iou", "placement_translation_error", "placement_scale_error",
-                  "placed_iou", "placed_iou_32", "placed_iou_ceiling", "placed_iou_gt_placement",
-                  "geometry_only_placement_translation_error",
-                  "geometry_only_placement_scale_error", "geometry_only_placed_iou",
-                  "geometry_only_placed_iou_32")
+MODEL_KEYS = ("pcn_iou", "decoder_iou", "decoder_iou_parts", "placement_translation_error",
+              "placement_scale_error", "placed_iou", "placed_iou_32", "placed_iou_ceiling",
+              "placed_iou_gt_placement", "geometry_only_placement_translation_error",
+              "geometry_only_placement_scale_error", "geometry_only_placed_iou",
+              "geometry_only_placed_iou_32")
 
 
 def update_manifest(session, mm: dict, command: str, dataset_hash: str | None) -> None:
-    """Write re-measured placement figures into the bundle's manifest "metrics" (weights
+    """Write re-measured model figures into the bundle's manifest "metrics" (weights
     untouched; the file table is rebuilt and verified by load_bundle). Only from the dataset the
     bundle was trained on: its test split is what the manifest's figures mean."""
     want = session.manifest.get("dataset_hash")
@@ -506,8 +512,8 @@ def update_manifest(session, mm: dict, command: str, dataset_hash: str | None) -
     man = dict(session.manifest)
     man.pop("models", None)
     man.pop("files", None)
-    man["metrics"] = {**man.get("metrics", {}), **{k: mm[k] for k in PLACEMENT_KEYS}}
-    man["metrics_remeasured"] = {"keys": list(PLACEMENT_KEYS), "command": command}
+    man["metrics"] = {**man.get("metrics", {}), **{k: mm[k] for k in MODEL_KEYS}}
+    man["metrics_remeasured"] = {"keys": list(MODEL_KEYS), "command": command}
     engine_weights.write_manifest(session.bundle, man)
     engine_weights.load_bundle(session.bundle)
 

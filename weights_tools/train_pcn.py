@@ -542,7 +542,7 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
                              device=device)
     z_all = _part_latents(ae, data, device)
     tcfg = tcfg or DecoderTrainConfig()
-    cfg = cfg or ImplicitConfig(latent_dim=ae.cfg.latent_dim, voxel_prior=True)
+    cfg = cfg or ImplicitConfig(latent_dim=ae.cfg.latent_dim, voxel_prior=True, prior_stencil=1)
     priors = _voxel_priors(ae, z_all, device) if cfg.voxel_prior else None
     epochs = max(1, int(round(tcfg.epochs * epochs_scale)))
     e16 = int(epochs * tcfg.frac_16)

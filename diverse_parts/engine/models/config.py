@@ -71,6 +71,11 @@ class ImplicitConfig(ConfigBase):
     # point: the MLP then refines a field that is already about right instead of learning it
     # from z alone (which 2-core training budgets leave badly underfit). False for old weights.
     voxel_prior: bool = False
+    # With the voxel prior: also sample it at the 3^3 (stencil 1) neighbouring voxel centres of
+    # the point, so the MLP sees the local shape of the field and can place a boundary inside a
+    # 32^3 voxel. Measured on chairs, 8 epochs on the same latents: 64^3 IoU 0.697 against 0.678
+    # for the single sample (which after 75 epochs still equals the upsampled prior). 0 = off.
+    prior_stencil: int = 0
 
 
 @dataclass

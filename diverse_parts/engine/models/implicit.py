@@ -24,7 +24,14 @@ class ImplicitDecoder(nn.Module):
         self.cfg = cfg = cfg or ImplicitConfig()
         self.layers = nn.ModuleList()
         prev = 0
-        self.n_point = 3 + (1 if cfg.voxel_prior else 0)  # xyz (+ the voxel prior)
+        if cfg.prior_stencil and not cfg.voxel_prior:
+            raise ValueError("prior_stencil needs voxel_prior")
+        k = 2 * cfg.prior_stencil + 1
+        self.n_prior = k ** 3 if cfg.voxel_prior else 0
+        self.n_point = 3 + self.n_prior  # xyz (+ the voxel prior at the stencil's offsets)
+        r = torch.arange(-cfg.prior_stencil, cfg.prior_stencil + 1, dtype=torch.float32)
+        offs = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+        self.register_buffer("_offsets", offs, persistent=False)  # in prior voxels
         for w in cfg.hidden:
             self.layers.append(nn.Linear(prev + self.n_point + cfg.latent_dim, w))
             prev = w
@@ -45,8 +52,7 @@ class ImplicitDecoder(nn.Module):
         if self.cfg.voxel_prior:
             if vox is None:
                 raise ValueError("this decoder needs the voxel prior volume")
-            prior = frames.sample_volume(vox, points)
-            points = torch.cat([points, prior[..., None].to(points.dtype)], -1)
+            points = torch.cat([points, self.sample_prior(vox, points).to(points.dtype)], -1)
         if points.shape[0] == 1 and not torch.is_grad_enabled():
             return self._forward_one(points[0], [zt[0] for zt in terms])[None]
         h = None
@@ -58,6 +64,16 @@ class ImplicitDecoder(nn.Module):
                 pre = pre + F.linear(h, w[:, :nh])
             h = F.leaky_relu(pre, self.cfg.leaky)
         return self.out(h)[..., 0]
+
+    def sample_prior(self, vox: Tensor, points: Tensor) -> Tensor:
+        """The prior ``vox [B, 1, R, R, R]`` at ``points [B, M, 3]`` and at the stencil's
+        neighbours (one prior voxel apart): ``[B, M, n_prior]``."""
+        if self.n_prior == 1:
+            return frames.sample_volume(vox, points)[..., None]
+        b, m = points.shape[:2]
+        q = points[:, :, None, :] + self._offsets.to(points.dtype) / vox.shape[-1]
+        return frames.sample_volume(vox, q.reshape(b, m * self.n_prior, 3)).reshape(
+            b, m, self.n_prior)
 
     def _forward_one(self, points: Tensor, terms: list[Tensor]) -> Tensor:
         """Inference for one part, ``points [M, k]``: the same sums as ``forward_terms`` with the
