@@ -168,11 +168,18 @@ def test_implicit_decoder_prior_stencil_samples_the_neighbours():
     centre = grid_centres(8)[None, [(3 * 8 + 4) * 8 + 5]]  # voxel (3, 4, 5)
     got = dec.sample_prior(vox, centre)[0, 0]
     assert torch.allclose(got, vox[0, 0, 2:5, 3:6, 4:7].reshape(-1), atol=1e-6)
-    # the stencil's middle sample is the single-sample prior, at any point
-    pts = torch.rand(2, 40, 3) - 0.5
+    # at any point, in the box or past it, each sample is the border-clamped prior at
+    # point + offset (what the one-channel-per-offset shortcut must reproduce), for k = 1 and 2
+    pts = (torch.rand(2, 40, 3) - 0.5) * 1.4
     vox2 = torch.rand(2, 1, 8, 8, 8)
+    for k in (1, 2):
+        d = ImplicitDecoder(ImplicitConfig(latent_dim=16, hidden=(8,), voxel_prior=True,
+                                           prior_stencil=k))
+        q = (pts[:, :, None, :] + d._offsets / 8).reshape(2, -1, 3)
+        want = sample_volume(vox2, q).reshape(2, 40, (2 * k + 1) ** 3)
+        assert torch.allclose(d.sample_prior(vox2, pts), want, atol=1e-5)
     assert torch.allclose(dec.sample_prior(vox2, pts)[..., 13], sample_volume(vox2, pts),
-                          atol=1e-6)
+                          atol=1e-5)
     # the batched training path and the one-part inference path agree
     z = torch.rand(1, 16)
     with torch.no_grad():

@@ -32,6 +32,9 @@ class ImplicitDecoder(nn.Module):
         r = torch.arange(-cfg.prior_stencil, cfg.prior_stencil + 1, dtype=torch.float32)
         offs = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
         self.register_buffer("_offsets", offs, persistent=False)  # in prior voxels
+        k3 = len(offs)
+        self.register_buffer("_shift_kernels", torch.eye(k3).reshape(k3, 1, k, k, k),
+                             persistent=False)
         for w in cfg.hidden:
             self.layers.append(nn.Linear(prev + self.n_point + cfg.latent_dim, w))
             prev = w
@@ -67,13 +70,25 @@ class ImplicitDecoder(nn.Module):
 
     def sample_prior(self, vox: Tensor, points: Tensor) -> Tensor:
         """The prior ``vox [B, 1, R, R, R]`` at ``points [B, M, 3]`` and at the stencil's
-        neighbours (one prior voxel apart): ``[B, M, n_prior]``."""
+        neighbours (one prior voxel apart): ``[B, M, n_prior]``, as ``frames.sample_volume``
+        gives them (border-clamped) at ``point + offset``.
+
+        One grid_sample of an ``n_prior``-channel volume instead of ``n_prior`` samples per
+        point: channel o is the prior shifted by o, over a grid ``prior_stencil`` voxels wider on
+        every side, so that clamping at its border equals clamping at the prior's."""
         if self.n_prior == 1:
             return frames.sample_volume(vox, points)[..., None]
+        k, r = self.cfg.prior_stencil, vox.shape[-1]
+        e = torch.arange(-2 * k, r + 2 * k, device=vox.device).clamp(0, r - 1)
+        pad = vox.index_select(2, e).index_select(3, e).index_select(4, e)  # replicate padding
+        n = r + 2 * k  # the wider grid: k more voxel centres on each side than the prior's
+        # one-hot kernels: output channel c is the padded prior shifted by offsets[c]
+        shifted = F.conv3d(pad, self._shift_kernels.to(vox.dtype))
         b, m = points.shape[:2]
-        q = points[:, :, None, :] + self._offsets.to(points.dtype) / vox.shape[-1]
-        return frames.sample_volume(vox, q.reshape(b, m * self.n_prior, 3)).reshape(
-            b, m, self.n_prior)
+        g = (2.0 * r / n * points[..., [2, 1, 0]]).reshape(b, 1, 1, m, 3).to(vox.dtype)
+        out = F.grid_sample(shifted, g, mode="bilinear", padding_mode="border",
+                            align_corners=False)
+        return out.reshape(b, self.n_prior, m).transpose(1, 2)
 
     def _forward_one(self, points: Tensor, terms: list[Tensor]) -> Tensor:
         """Inference for one part, ``points [M, k]``: the same sums as ``forward_terms`` with the
