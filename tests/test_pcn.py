@@ -186,6 +186,10 @@ def test_implicit_decoder_prior_stencil_samples_the_neighbours():
         one = dec.forward_terms(pts[:1], dec.latent_terms(z), vox2[:1])
     assert torch.allclose(one, dec(pts[:1].expand(2, -1, -1), z.expand(2, -1),
                                    vox2[:1].expand(2, -1, -1, -1, -1))[0].detach(), atol=1e-5)
+    # meshing passes the prepared prior volume once per part: the same field
+    with torch.no_grad():
+        again = dec.forward_terms(pts[:1], dec.latent_terms(z), prior=dec.prior_volume(vox2[:1]))
+    assert torch.equal(one, again)
     with pytest.raises(ValueError, match="needs voxel_prior"):
         ImplicitDecoder(ImplicitConfig(prior_stencil=1))
 

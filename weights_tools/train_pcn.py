@@ -521,8 +521,8 @@ def evaluate_decoder(dec, z: torch.Tensor, data: PartData, idx: np.ndarray, devi
     for p in idx:
         gt = torch.from_numpy(_unpack(data.part64[p:p + 1], data.res64).reshape(-1))
         terms = dec.latent_terms(z[p:p + 1].to(device))
-        vol = None if priors is None else priors[p:p + 1].float().to(device)
-        pred = torch.cat([dec.forward_terms(pts[None, a:a + chunk], terms, vol)[0] >= 0
+        prior = None if priors is None else dec.prior_volume(priors[p:p + 1].float().to(device))
+        pred = torch.cat([dec.forward_terms(pts[None, a:a + chunk], terms, prior=prior)[0] >= 0
                           for a in range(0, pts.shape[0], chunk)]).cpu()
         ious.append(iou(pred[None], gt[None]))
     return float(torch.cat(ious).mean())

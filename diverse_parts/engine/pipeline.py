@@ -213,9 +213,11 @@ def mesh_latent(models: Models, z: torch.Tensor, resolution: int,
     # implicit field's coarse samples miss a thin part
     hint = (torch.nn.functional.max_pool3d(vox, 2)[0, 0] >= HINT_LEVEL).numpy()
 
+    prior = models.decoder.prior_volume(vox) if models.decoder.cfg.voxel_prior else None
+
     def field(points: np.ndarray) -> np.ndarray:
         pts = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32))[None]
-        return torch.sigmoid(models.decoder.forward_terms(pts, terms, vox))[0].numpy()
+        return torch.sigmoid(models.decoder.forward_terms(pts, terms, prior=prior))[0].numpy()
 
     verts, faces, _ = extract_part_mesh(field, resolution=resolution, hint=hint)
     return verts, faces

@@ -45,17 +45,20 @@ class ImplicitDecoder(nn.Module):
         d = self.cfg.latent_dim
         return [F.linear(z, lin.weight[:, -d:], lin.bias) for lin in self.layers]
 
-    def forward_terms(self, points: Tensor, terms: list[Tensor], vox: Tensor | None = None
-                      ) -> Tensor:
+    def forward_terms(self, points: Tensor, terms: list[Tensor], vox: Tensor | None = None,
+                      prior: Tensor | None = None) -> Tensor:
         """Decode ``points [B, M, 3]`` given ``latent_terms(z)``; returns logits ``[B, M]``.
 
         ``vox [B, 1, 32, 32, 32]``: the PCN's reconstruction of z, sampled here at the points
-        (configs with ``voxel_prior``; ignored otherwise)."""
+        (configs with ``voxel_prior``; ignored otherwise). ``prior``: ``prior_volume(vox)``
+        instead, for callers that decode one part in several passes (meshing)."""
         d, k = self.cfg.latent_dim, self.n_point
         if self.cfg.voxel_prior:
-            if vox is None:
-                raise ValueError("this decoder needs the voxel prior volume")
-            points = torch.cat([points, self.sample_prior(vox, points).to(points.dtype)], -1)
+            if prior is None:
+                if vox is None:
+                    raise ValueError("this decoder needs the voxel prior volume")
+                prior = self.prior_volume(vox)
+            points = torch.cat([points, self._sample(prior, points).to(points.dtype)], -1)
         if points.shape[0] == 1 and not torch.is_grad_enabled():
             return self._forward_one(points[0], [zt[0] for zt in terms])[None]
         h = None
@@ -68,27 +71,33 @@ class ImplicitDecoder(nn.Module):
             h = F.leaky_relu(pre, self.cfg.leaky)
         return self.out(h)[..., 0]
 
-    def sample_prior(self, vox: Tensor, points: Tensor) -> Tensor:
-        """The prior ``vox [B, 1, R, R, R]`` at ``points [B, M, 3]`` and at the stencil's
-        neighbours (one prior voxel apart): ``[B, M, n_prior]``, as ``frames.sample_volume``
-        gives them (border-clamped) at ``point + offset``.
-
-        One grid_sample of an ``n_prior``-channel volume instead of ``n_prior`` samples per
-        point: channel o is the prior shifted by o, over a grid ``prior_stencil`` voxels wider on
-        every side, so that clamping at its border equals clamping at the prior's."""
+    def prior_volume(self, vox: Tensor) -> Tensor:
+        """What the points sample: ``vox`` itself, or with a stencil one channel per offset,
+        the prior shifted by it, on a grid ``prior_stencil`` voxels wider on every side (so that
+        clamping at its border equals clamping at the prior's). One grid_sample of this volume
+        gives all the stencil's samples (half the time of one sample per offset)."""
         if self.n_prior == 1:
-            return frames.sample_volume(vox, points)[..., None]
+            return vox
         k, r = self.cfg.prior_stencil, vox.shape[-1]
         e = torch.arange(-2 * k, r + 2 * k, device=vox.device).clamp(0, r - 1)
         pad = vox.index_select(2, e).index_select(3, e).index_select(4, e)  # replicate padding
-        n = r + 2 * k  # the wider grid: k more voxel centres on each side than the prior's
         # one-hot kernels: output channel c is the padded prior shifted by offsets[c]
-        shifted = F.conv3d(pad, self._shift_kernels.to(vox.dtype))
+        return F.conv3d(pad, self._shift_kernels.to(vox.dtype))
+
+    def _sample(self, prior: Tensor, points: Tensor) -> Tensor:
+        n = prior.shape[-1]
+        r = n - 2 * self.cfg.prior_stencil  # the prior's own resolution
         b, m = points.shape[:2]
-        g = (2.0 * r / n * points[..., [2, 1, 0]]).reshape(b, 1, 1, m, 3).to(vox.dtype)
-        out = F.grid_sample(shifted, g, mode="bilinear", padding_mode="border",
+        g = (2.0 * r / n * points[..., [2, 1, 0]]).reshape(b, 1, 1, m, 3).to(prior.dtype)
+        out = F.grid_sample(prior, g, mode="bilinear", padding_mode="border",
                             align_corners=False)
         return out.reshape(b, self.n_prior, m).transpose(1, 2)
+
+    def sample_prior(self, vox: Tensor, points: Tensor) -> Tensor:
+        """The prior ``vox [B, 1, R, R, R]`` at ``points [B, M, 3]`` and at the stencil's
+        neighbours (one prior voxel apart): ``[B, M, n_prior]``, the values
+        ``frames.sample_volume`` gives (border-clamped) at ``point + offset``."""
+        return self._sample(self.prior_volume(vox), points)
 
     def _forward_one(self, points: Tensor, terms: list[Tensor]) -> Tensor:
         """Inference for one part, ``points [M, k]``: the same sums as ``forward_terms`` with the
