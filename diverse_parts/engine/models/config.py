@@ -73,8 +73,8 @@ class ImplicitConfig(ConfigBase):
     voxel_prior: bool = False
     # With the voxel prior: also sample it at the 3^3 (stencil 1) neighbouring voxel centres of
     # the point, so the MLP sees the local shape of the field and can place a boundary inside a
-    # 32^3 voxel. Measured on chairs, 8 epochs on the same latents: 64^3 IoU 0.697 against 0.678
-    # for the single sample (which after 75 epochs still equals the upsampled prior). 0 = off.
+    # 32^3 voxel. Chair v5, same latents: 64^3 IoU 0.785 on all test parts after 50 epochs,
+    # against 0.745 for the single sample after 75 (which equals the upsampled prior). 0 = off.
     prior_stencil: int = 0
 
 

@@ -10,7 +10,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .. import frames
 from .config import ImplicitConfig
 
 Tensor = torch.Tensor
