@@ -175,7 +175,9 @@ def test_implicit_decoder_prior_stencil_samples_the_neighbours():
     for k in (1, 2):
         d = ImplicitDecoder(ImplicitConfig(latent_dim=16, hidden=(8,), voxel_prior=True,
                                            prior_stencil=k))
-        q = (pts[:, :, None, :] + d._offsets / 8).reshape(2, -1, 3)
+        r = torch.arange(-k, k + 1, dtype=torch.float32)
+        offsets = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+        q = (pts[:, :, None, :] + offsets / 8).reshape(2, -1, 3)
         want = sample_volume(vox2, q).reshape(2, 40, (2 * k + 1) ** 3)
         assert torch.allclose(d.sample_prior(vox2, pts), want, atol=1e-5)
     assert torch.allclose(dec.sample_prior(vox2, pts)[..., 13], sample_volume(vox2, pts),

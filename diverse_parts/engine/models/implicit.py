@@ -28,11 +28,9 @@ class ImplicitDecoder(nn.Module):
         k = 2 * cfg.prior_stencil + 1
         self.n_prior = k ** 3 if cfg.voxel_prior else 0
         self.n_point = 3 + self.n_prior  # xyz (+ the voxel prior at the stencil's offsets)
-        r = torch.arange(-cfg.prior_stencil, cfg.prior_stencil + 1, dtype=torch.float32)
-        offs = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
-        self.register_buffer("_offsets", offs, persistent=False)  # in prior voxels
-        k3 = len(offs)
-        self.register_buffer("_shift_kernels", torch.eye(k3).reshape(k3, 1, k, k, k),
+        # one-hot k^3 kernels; channel c shifts by the c-th offset of the k x k x k block, in
+        # C order (x slowest), each offset in -prior_stencil..prior_stencil voxels
+        self.register_buffer("_shift_kernels", torch.eye(k ** 3).reshape(-1, 1, k, k, k),
                              persistent=False)
         for w in cfg.hidden:
             self.layers.append(nn.Linear(prev + self.n_point + cfg.latent_dim, w))
