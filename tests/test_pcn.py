@@ -316,3 +316,33 @@ def test_refine_placement_trains_only_the_heads(tmp_path):
     assert [e["epoch"] for e in logged] == [0, 1, 2, 2] and "test" in logged[-1]
     assert train_pcn.refine_placement(tmp_path, data, epochs=2, lr_factor=0.5,
                                       progress=False) == r
+
+
+def test_refiner_stage_on_toy_data(tmp_path):
+    """The refiner stage trains on a run's PCN and heads, reports the head's own figures beside
+    the refined ones, resumes to the same result, and ships in the exported bundle."""
+    from diverse_parts.engine import weights
+    from diverse_parts.engine.models.config import PCNTrainConfig, RefinerConfig
+    from diverse_parts.engine.session import load_models
+    from weights_tools import export, train_pcn
+    from weights_tools.train_refiner import RefinerTrainConfig, train_refiner
+
+    data = train_pcn.prepare_data(_ToyDataset())
+    train_pcn.train_pcn(
+        tmp_path, data, ae_cfg=AutoencoderConfig(channels=(4, 8, 8, 16), latent_dim=16),
+        loc_cfg=LocalizerConfig(channels=(4, 4, 8, 8), hidden=(16,), latent_dim=16),
+        tcfg=PCNTrainConfig(epochs=1, batch_size=12), eval_every=0, progress=False)
+    cfg = RefinerConfig(res=16, channels=(4, 8, 8, 8), hidden=(16,))
+    tcfg = RefinerTrainConfig(epochs=2, batch_size=6)
+    m = train_refiner(tmp_path, data, cfg=cfg, tcfg=tcfg, progress=False)
+    for k in ("placed_iou", "unrefined_placed_iou", "placement_translation_error",
+              "unrefined_placement_translation_error"):
+        assert 0.0 <= m[k] <= 1.0, k
+    # the geometry-only head and the reconstruction are not the refiner's business
+    assert m["geometry_only_placed_iou"] == pytest.approx(
+        json.loads((tmp_path / "metrics.json").read_text())["pcn"]["geometry_only_placed_iou"])
+    assert m["placement_translation_error"] != m["unrefined_placement_translation_error"]
+    assert train_refiner(tmp_path, data, cfg=cfg, tcfg=tcfg, progress=False) == m
+    export.export(tmp_path, tmp_path / "bundle", "chair", require=("pcn", "localizer"))
+    b = weights.load_bundle(tmp_path / "bundle")
+    assert b["modules"]["refiner"].cfg.res == 16

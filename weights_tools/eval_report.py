@@ -179,6 +179,7 @@ def render_section(category: str, r: dict) -> str:
     mm = r.get("models")
     if mm:
         man = mm.get("manifest", {})
+        refined = "unrefined_placed_iou" in mm
         L += ["", "### Model metrics on the test split (issue 4)", "",
               f"{mm['n_test_parts']} test parts, each placed given the rest of its shape; the heads "
               "see the PCN reconstruction; placed IoU = that reconstruction resampled by the "
@@ -203,6 +204,13 @@ def render_section(category: str, r: dict) -> str:
               f"| ceiling: GT part, GT placement (64^3) | {mm['placed_iou_ceiling']:.3f} | | |",
               f"| ceiling: reconstruction, GT placement (64^3) | "
               f"{mm['placed_iou_gt_placement']:.3f} | | |"]
+        if refined:
+            L += ["", "The assembly-aware figures are after the placement refiner's corrections "
+                  "(as suggestions are placed); the head alone, before them: translation error "
+                  f"{mm['unrefined_placement_translation_error']:.4f}, median scale error "
+                  f"{mm['unrefined_placement_scale_error']:.1%}, placed IoU "
+                  f"{mm['unrefined_placed_iou']:.3f} at 64^3 and "
+                  f"{mm['unrefined_placed_iou_32']:.3f} at 32^3."]
     if any(k in r for k in ("diversity", "synthesis", "placement")):
         L += ["", "### Targets", ""] + check_targets(r)
     t = r["timings_s"]

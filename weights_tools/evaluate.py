@@ -439,8 +439,11 @@ def placement_check(session, ds, shapes: np.ndarray) -> dict:
     models = session.models
     heads = {"geometry_only": (models.localizer_geometry, False)}
     aware = load_aware_localizer(session)
+    refiner = models.refiner
     if aware is not None:
         heads["assembly_aware"] = (aware, True)
+        if refiner is not None:  # as suggestions are placed; the head alone for comparison
+            heads["assembly_aware_unrefined"] = (aware, True)
     res = {name: {"shapes_misplaced": 0, "parts_misplaced": 0, "t_err_mean": 0.0,
                   "s_err_mean": 0.0} for name in heads}
     n_parts = 0
@@ -451,12 +454,15 @@ def placement_check(session, ds, shapes: np.ndarray) -> dict:
         placed = ds.placed_grids(parts)
         ctx = np.stack([placed[np.arange(len(parts)) != j].any(0) for j in range(len(parts))])
         ctx_vol = prepare_volume(ctx)
+        ctx_fine = torch.from_numpy(ctx)[:, None].float()
         y = models.autoencoder.encode(ctx_vol)
         s_gt = torch.as_tensor(ds.scale[parts], dtype=torch.float32)
         t_gt = torch.as_tensor(ds.translation[parts], dtype=torch.float32)
         n_parts += len(parts)
         for name, (head, uses_y) in heads.items():
             s, t = head(recon, y, ctx_vol) if uses_y else head(recon)
+            if name == "assembly_aware" and refiner is not None:
+                s, t = refiner.refine(recon, ctx_fine, s, t)
             te = (t - t_gt).norm(dim=1)
             se = (s / s_gt - 1).abs()
             bad = (te > MISPLACED_T) | (se > MISPLACED_S)
@@ -483,7 +489,8 @@ def model_metrics(session, ds) -> dict:
     if aware is None:
         raise engine_weights.WeightsError(f"{session.bundle}: no assembly-aware localiser")
     ae, dec = session.models.autoencoder, session.models.decoder
-    out = evaluate_placement(ae, aware, session.models.localizer_geometry, data, data.test, "cpu")
+    out = evaluate_placement(ae, aware, session.models.localizer_geometry, data, data.test, "cpu",
+                             refiner=session.models.refiner)
     z = _part_latents(ae, data, "cpu")
     priors = _voxel_priors(ae, z, "cpu") if dec.cfg.voxel_prior else None
     out["decoder_iou"] = evaluate_decoder(dec, z, data, data.test, "cpu", priors=priors)
@@ -498,6 +505,10 @@ MODEL_KEYS = ("pcn_iou", "decoder_iou", "decoder_iou_parts", "placement_translat
               "placed_iou_gt_placement", "geometry_only_placement_translation_error",
               "geometry_only_placement_scale_error", "geometry_only_placed_iou",
               "geometry_only_placed_iou_32")
+# with a placement refiner: the assembly-aware head's own figures, before its corrections
+UNREFINED_KEYS = tuple(f"unrefined_{k}" for k in ("placement_translation_error",
+                                                  "placement_scale_error", "placed_iou",
+                                                  "placed_iou_32"))
 
 
 def update_manifest(session, mm: dict, command: str, dataset_hash: str | None) -> None:
@@ -512,8 +523,10 @@ def update_manifest(session, mm: dict, command: str, dataset_hash: str | None) -
     man = dict(session.manifest)
     man.pop("models", None)
     man.pop("files", None)
-    man["metrics"] = {**man.get("metrics", {}), **{k: mm[k] for k in MODEL_KEYS}}
-    man["metrics_remeasured"] = {"keys": list(MODEL_KEYS), "command": command}
+    keys = MODEL_KEYS + tuple(k for k in UNREFINED_KEYS if k in mm)
+    metrics = {k: v for k, v in man.get("metrics", {}).items() if k not in UNREFINED_KEYS}
+    man["metrics"] = {**metrics, **{k: mm[k] for k in keys}}
+    man["metrics_remeasured"] = {"keys": list(keys), "command": command}
     engine_weights.write_manifest(session.bundle, man)
     engine_weights.load_bundle(session.bundle)
 

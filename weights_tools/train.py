@@ -1,7 +1,7 @@
 """``python -m weights_tools train``: train one category's models stage by stage.
 
     python -m weights_tools train --category chair --data data/chair --out runs/chair \
-        --stage pcn|decoder|psn|prior|placement|all --psn mdn,cgan,cimle,cddpm --device cpu \
+        --stage pcn|decoder|psn|prior|placement|refiner|all --psn mdn,cgan,cimle,cddpm --device cpu \
         --epochs-scale 1 --seed 0
 
 Stages write their final weights to ``<out>/weights`` (engine.weights format), resumable
@@ -23,7 +23,8 @@ import torch
 STAGES = ("pcn", "decoder", "psn", "prior")  # what --stage all runs, in this order
 # Optional: more localiser-only epochs at a lower rate on a trained pcn stage (train_pcn's
 # refine_placement); it leaves the autoencoder alone, so later stages need not re-run.
-EXTRA_STAGES = ("placement",)
+# refiner: the placement refiner (train_refiner), on a run's trained pcn stage and its heads.
+EXTRA_STAGES = ("placement", "refiner")
 
 
 def seed_everything(seed: int) -> None:
@@ -64,7 +65,7 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
     for stage in stages:
         seed_everything(seed)
         t0 = time.time()
-        if stage in ("pcn", "decoder", "placement") and data is None:
+        if stage in ("pcn", "decoder", "placement", "refiner") and data is None:
             t1 = time.time()
             data = train_pcn.prepare_data(ds)
             print(f"[data] {data.part32.shape[0]} parts ({len(data.train)} train, "
@@ -74,6 +75,10 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
         elif stage == "placement":
             results[stage] = train_pcn.refine_placement(
                 out, data, device, seed, epochs=max(1, round(10 * epochs_scale)))
+        elif stage == "refiner":
+            from weights_tools.train_refiner import train_refiner
+
+            results[stage] = train_refiner(out, data, device, seed, epochs_scale)
         elif stage == "decoder":
             try:
                 samples = (train_pcn._get(ds, "parts", "sample_points"),

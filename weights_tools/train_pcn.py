@@ -179,6 +179,27 @@ def assembly_volumes(data: PartData, idx: np.ndarray, rng: np.random.Generator,
     return torch.stack(out)
 
 
+def assembly64(data: PartData, i: int, rng: np.random.Generator | None = None,
+               partial: float = 0.0) -> np.ndarray:
+    """Bool 64^3 union of the other parts of part ``i``'s shape (a random non-empty subset of
+    them with probability ``partial``)."""
+    a, b = (int(v) for v in data.part_ptr[data.shape_of[i]:data.shape_of[i] + 2])
+    others = [k for k in range(a, b) if k != i]
+    if rng is not None and len(others) > 1 and rng.random() < partial:
+        keep = rng.random(len(others)) < 0.5
+        if not keep.any():
+            keep[rng.integers(len(others))] = True
+        others = [k for k, f in zip(others, keep) if f]
+    grids = _unpack(data.placed64[others], data.res64)
+    return grids.any(0) if len(others) else np.zeros((data.res64,) * 3, bool)
+
+
+def assembly_batch(data: PartData, idx: np.ndarray) -> torch.Tensor:
+    """Float ``[B, 1, 64, 64, 64]`` full assemblies of the other parts of parts ``idx``."""
+    return torch.from_numpy(np.stack([assembly64(data, int(i)) for i in idx])
+                            )[:, None].float()
+
+
 # ----------------------------------------------------------------------------- helpers
 class JsonlLog:
     def __init__(self, path: Path):
@@ -245,7 +266,7 @@ def _batches(idx: np.ndarray, bs: int, seed: int, epoch: int) -> list[np.ndarray
 # ----------------------------------------------------------------------------- PCN stage
 @torch.no_grad()
 def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, device,
-                       bs: int = 32) -> dict:
+                       bs: int = 32, refiner=None) -> dict:
     """Placement metrics on test parts (fractions), each part placed given the rest of its shape.
 
     As at suggestion time the heads see the PCN's reconstruction, and the placed-part IoU is
@@ -255,11 +276,16 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
     parts are 1-2 voxels), so 32^3 mostly measures resampling; ``placed_iou_ceiling`` (GT part,
     GT placement, 64^3) and ``placed_iou_gt_placement`` (reconstruction, GT placement) say how
     much of the gap is placement. ``geometry_only_*``: the paper's head, from the part alone.
+    With a ``refiner`` the assembly-aware figures are after its corrections (against the 64^3
+    assembly of the other parts), and ``unrefined_*`` keep the head's own.
     """
     ae.eval()
     loc_aware.eval()
     loc_geo.eval()
-    acc = {k: ([], [], [], []) for k in ("", "geometry_only_")}
+    acc = {k: ([], [], [], []) for k in ("", "geometry_only_")
+           + (("unrefined_",) if refiner is not None else ())}
+    if refiner is not None:
+        refiner.eval()
     pcn, ceiling, gt_place = [], [], []
     r64 = data.res64
     for a in range(0, len(idx), bs):
@@ -273,6 +299,9 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
         others = data.others32[i].float().to(device)
         y = ae.encode(others)
         preds = {"": loc_aware(rec, y, others), "geometry_only_": loc_geo(rec)}
+        if refiner is not None:
+            preds["unrefined_"] = preds[""]
+            preds[""] = refiner.refine(rec, assembly_batch(data, i).to(device), *preds[""])
         for key, (s_hat, t_hat) in preds.items():
             acc[key][0].append(torch.linalg.vector_norm(t_hat - t, dim=1).cpu())
             acc[key][1].append(((s_hat - s).abs() / s).cpu())

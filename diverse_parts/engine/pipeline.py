@@ -48,6 +48,7 @@ class Models:
     psns: dict[str, torch.nn.Module]
     labels: tuple[str, ...]
     assembly_aware: bool
+    refiner: torch.nn.Module | None = None  # corrects the assembly-aware head's placements
 
 
 @dataclass
@@ -183,18 +184,22 @@ def sample_candidates(models: Models, model: str, y: torch.Tensor, m: int,
 
 @torch.no_grad()
 def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor,
-                   assembly_vol: torch.Tensor | None = None
+                   assembly_vol: torch.Tensor | None = None,
+                   assembly_fine: torch.Tensor | None = None
                    ) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor,
                               torch.Tensor]:
     """Labels, label probabilities, (s, t), placed volumes and the voxel reconstructions
     ``[m,1,32,32,32]`` of candidate latents.
 
-    ``assembly_vol [1,1,32,32,32]``: the volume y encodes, for localisers that also see it."""
+    ``assembly_vol [1,1,32,32,32]``: the volume y encodes, for localisers that also see it;
+    ``assembly_fine [1,1,64,64,64]``: the assembly grid, for the placement refiner."""
     probs = torch.softmax(models.classifier(z), dim=1)
     vol = torch.sigmoid(models.autoencoder.decode(z))
     yy = y.expand(len(z), -1)
     asm = None if assembly_vol is None else assembly_vol.expand(len(z), -1, -1, -1, -1)
     s, t = (models.localizer(vol, yy, asm) if models.assembly_aware else models.localizer(vol))
+    if models.refiner is not None and models.assembly_aware and assembly_fine is not None:
+        s, t = models.refiner.refine(vol, assembly_fine, s, t)
     placed = frames.place_volume(vol, s, t)
     return probs.argmax(1).numpy(), probs.max(1).values.numpy(), s, t, placed, vol
 
@@ -337,7 +342,9 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     z = sample_candidates(models, model, cond.y, m, gen)                              # 4
     lap("sample", 0.2)
     asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
-    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y, asm_vol)  # 5-6
+    asm_fine = torch.from_numpy(cond.grid)[None, None].float()
+    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y, asm_vol,  # 5-6
+                                                           asm_fine)
     if label is not None:
         allowed = labels == models.labels.index(label)
     else:

@@ -76,7 +76,8 @@ def load_models(bundle: Path, device: str = "cpu") -> tuple[Models, dict]:
     models = Models(autoencoder=mods["pcn"], localizer=localizer,
                     localizer_geometry=mods["localizer_geometry_only"], decoder=mods["decoder"],
                     classifier=mods["classifier"], psns=psns, labels=labels,
-                    assembly_aware=use_aware)
+                    assembly_aware=use_aware,
+                    refiner=mods.get("refiner") if use_aware else None)
     prior = mods.get("prior")
     return models, {"manifest": manifest, "prior": prior}
 

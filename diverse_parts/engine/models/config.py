@@ -111,3 +111,21 @@ class DecoderTrainConfig(ConfigBase):
     # on dataset near-surface/uniform samples mixed with 64^3 voxel centres
     frac_16: float = 0.1
     frac_32: float = 0.25
+
+
+@dataclass
+class RefinerConfig(ConfigBase):
+    """Placement refiner: corrects (s, t) from a window around the placed part.
+
+    The window is the part's own frame widened by ``window`` (1.25: a quarter of the part's size
+    of context around it) sampled at ``res``^3, so small parts are seen at a finer step than
+    the 32^3 shape grid. Each step moves t by at most ``max_step`` part widths per axis and s
+    by at most a factor exp(+-max_step).
+    """
+    res: int = 32
+    window: float = 1.25
+    channels: tuple = (16, 32, 64, 64)  # ~0.56 M parameters: a bundle stays under 15 MiB
+    hidden: tuple = (256,)
+    max_step: float = 0.15
+    steps: int = 2
+    leaky: float = 0.2
