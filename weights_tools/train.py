@@ -1,7 +1,7 @@
 """``python -m weights_tools train``: train one category's models stage by stage.
 
     python -m weights_tools train --category chair --data data/chair --out runs/chair \
-        --stage pcn|decoder|psn|prior|placement|refiner|all --psn mdn,cgan,cimle,cddpm --device cpu \
+        --stage pcn|refiner|decoder|psn|prior|placement|all --psn mdn,cgan,cimle,cddpm --device cpu \
         --epochs-scale 1 --seed 0
 
 Stages write their final weights to ``<out>/weights`` (engine.weights format), resumable
@@ -20,11 +20,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-STAGES = ("pcn", "decoder", "psn", "prior")  # what --stage all runs, in this order
+# what --stage all runs, in this order; the refiner (train_refiner) learns to correct the
+# pcn stage's assembly-aware head, so it follows that stage (and must re-run after "placement")
+STAGES = ("pcn", "refiner", "decoder", "psn", "prior")
 # Optional: more localiser-only epochs at a lower rate on a trained pcn stage (train_pcn's
 # refine_placement); it leaves the autoencoder alone, so later stages need not re-run.
-# refiner: the placement refiner (train_refiner), on a run's trained pcn stage and its heads.
-EXTRA_STAGES = ("placement", "refiner")
+EXTRA_STAGES = ("placement",)
 
 
 def seed_everything(seed: int) -> None:

@@ -38,7 +38,7 @@ except ImportError:  # pragma: no cover - tqdm is a pinned dependency
 
 @dataclass
 class RefinerTrainConfig(ConfigBase):
-    epochs: int = 8
+    epochs: int = 100  # the train split is small (chair: ~1.5k parts); noise makes each epoch new
     batch_size: int = 32
     lr: float = 1e-3
     # noise around the true placement, shape units per axis (one of these widths per sample)
@@ -47,6 +47,7 @@ class RefinerTrainConfig(ConfigBase):
     head_share: float = 0.5   # samples placed by the head itself (full assembly)
     partial: float = 0.3      # samples against a random subset of the other parts
     beta: float = 0.5         # smooth-L1 knee, in voxels
+    mirror: float = 0.5       # samples mirrored in x (the categories are left-right symmetric)
 
 
 def _load_heads(run_dir: Path, device) -> tuple:
@@ -153,6 +154,14 @@ def train_refiner(run_dir: str | Path, data: PartData, device: str = "cpu", seed
             asm = torch.stack([torch.from_numpy(assembly64(data, int(p), rng, float(q)))
                                for p, q in zip(i, partial)])[:, None].float().to(device)
             vol = recs[k].float().to(device)
+            flip = torch.rand(len(i), generator=g) < tcfg.mirror
+            if flip.any():  # x -> -x: part, assembly and placement together
+                vol[flip] = vol[flip].flip(2)
+                asm[flip] = asm[flip].flip(2)
+                sign = torch.where(flip, -1.0, 1.0)
+                t, t_in = t.clone(), t_in.clone()
+                t[:, 0] *= sign
+                t_in[:, 0] *= sign
             s_new, t_new = model.step(vol, asm, s_in.to(device), t_in.to(device))
             loss = refiner_loss(s_new, t_new, s_in.to(device), s.to(device), t.to(device), res,
                                 tcfg.beta).mean()

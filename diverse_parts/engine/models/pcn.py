@@ -57,6 +57,18 @@ def _conv_stack(channels: tuple, leaky: float, cin: int = 1) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def zero_start_mlp(dims: list[int], out: int, leaky: float) -> nn.Sequential:
+    """Linear + leaky ReLU through ``dims``, then a linear layer to ``out`` that starts at zero
+    (the network's first outputs are its output activation at 0, whatever the input)."""
+    fcs = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        fcs += [nn.Linear(a, b), nn.LeakyReLU(leaky)]
+    fcs.append(nn.Linear(dims[-1], out))
+    nn.init.zeros_(fcs[-1].weight)
+    nn.init.zeros_(fcs[-1].bias)
+    return nn.Sequential(*fcs)
+
+
 class PartAutoencoder(nn.Module):
     """Encoder 32->16->8->4->2 (k4 s2 p1, BN, leaky ReLU) + FC -> sigmoid latent; mirrored decoder.
 
@@ -119,15 +131,8 @@ class Localizer(nn.Module):
                                if cfg.assembly_aware and cfg.assembly_convs else None)
         dims = [feat * (2 if self.assembly_convs is not None else 1)
                 + (cfg.latent_dim if cfg.assembly_aware else 0)]
-        dims += list(cfg.hidden)
-        fcs = []
-        for a, b in zip(dims[:-1], dims[1:]):
-            fcs += [nn.Linear(a, b), nn.LeakyReLU(cfg.leaky)]
-        fcs.append(nn.Linear(dims[-1], 4))
-        self.fc = nn.Sequential(*fcs)
         # Start near the data's typical placement (s ~ 0.5, t ~ 0) rather than at random.
-        nn.init.zeros_(self.fc[-1].weight)
-        nn.init.zeros_(self.fc[-1].bias)
+        self.fc = zero_start_mlp([*dims, *cfg.hidden], 4, cfg.leaky)
 
     def forward(self, vol: Tensor, y: Tensor | None = None, assembly: Tensor | None = None
                 ) -> tuple[Tensor, Tensor]:

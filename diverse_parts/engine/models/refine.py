@@ -16,7 +16,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import RefinerConfig
-from .pcn import _conv_stack
+from .pcn import _conv_stack, zero_start_mlp
 
 Tensor = torch.Tensor
 
@@ -64,15 +64,8 @@ class PlacementRefiner(nn.Module):
         if bottom < 1 or (bottom << n) != cfg.res:
             raise ValueError("res must be divisible by 2**len(channels)")
         self.convs = _conv_stack(cfg.channels, cfg.leaky, cin=3)
-        dims = [cfg.channels[-1] * bottom ** 3, *cfg.hidden]
-        fcs = []
-        for a, b in zip(dims[:-1], dims[1:]):
-            fcs += [nn.Linear(a, b), nn.LeakyReLU(cfg.leaky)]
-        fcs.append(nn.Linear(dims[-1], 4))
-        self.fc = nn.Sequential(*fcs)
         # An untrained refiner leaves placements as they are.
-        nn.init.zeros_(self.fc[-1].weight)
-        nn.init.zeros_(self.fc[-1].bias)
+        self.fc = zero_start_mlp([cfg.channels[-1] * bottom ** 3, *cfg.hidden], 4, cfg.leaky)
 
     def forward(self, window: Tensor) -> tuple[Tensor, Tensor]:
         out = self.cfg.max_step * torch.tanh(self.fc(self.convs(window).flatten(1)))
