@@ -5,7 +5,9 @@
     3. encode     the assembly volume with the part encoder: the condition y
     4. sample     candidate part latents z_1..z_m from the part suggestion network (m >= n)
     5. name       each candidate with the label classifier (optional requested label)
-    6. place      decode each z to a volume; the localiser predicts (s, t) from it and y
+    6. place      decode each z to a volume; the localiser predicts (s, t) from it and y, and
+                  the refiner (where the bundle has one) corrects it from how the placed part
+                  meets the 64^3 assembly
     7. select     drop duplicates / heavy overlaps / floating parts; keep the n most diverse
     8. mesh       the implicit decoder's field, coarse to fine, marching cubes, in the part frame
     9. return     vertices moved by (s, t) into the shape frame, then back to world coordinates
