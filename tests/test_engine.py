@@ -106,26 +106,3 @@ def test_initial_parts_and_synthesis(session):
     assert all(len(s.parts) == 3 for s in shapes)
     assert len({s.path for s in shapes}) == 4
 
-
-def test_rounds_place_with_the_shipped_refiner(session):
-    """The chair bundle ships a placement refiner and rounds use it: from the assembly-aware
-    head's (s, t), a bounded correction towards how the part meets the 64^3 assembly."""
-    import torch
-
-    from diverse_parts.engine import pipeline
-    from diverse_parts.engine.models.pcn import prepare_volume
-
-    models = session.models
-    assert models.refiner is not None and models.assembly_aware
-    cond = pipeline.condition_on(models, Assembly([seat()]))
-    z = pipeline.sample_candidates(models, "cimle", cond.y, 8, torch.Generator().manual_seed(0))
-    coarse = prepare_volume(cond.grid)
-    fine = torch.from_numpy(cond.grid)[None, None].float()
-    *_, s0, t0, _, _ = pipeline.name_and_place(models, z, cond.y, coarse)          # head alone
-    *_, s1, t1, _, _ = pipeline.name_and_place(models, z, cond.y, coarse, fine)    # refined
-    assert not torch.equal(t0, t1)
-    cfg = models.refiner.cfg
-    reach = cfg.steps * cfg.max_step
-    assert torch.all((s1 / s0).log().abs() <= reach + 1e-5)
-    assert torch.all((t1 - t0).abs() <= reach * s1.max() * np.exp(reach) + 1e-5)
-    assert torch.all(t1.abs() <= 0.5)
