@@ -5,11 +5,11 @@
     3. encode     the assembly volume with the part encoder: the condition y
     4. sample     candidate part latents z_1..z_m from the part suggestion network (m >= n)
     5. name       each candidate with the label classifier (optional requested label)
-    6. place      decode each z to a volume; the localiser predicts (s, t) from it and y, and
-                  the refiner (where the bundle has one) corrects it from how the placed part
-                  meets the 64^3 assembly
+    6. place      decode each z to a volume; the localiser predicts (s, t) from it and y
     7. select     drop duplicates / heavy overlaps / floating parts; keep the n most diverse
-    8. mesh       the implicit decoder's field, coarse to fine, marching cubes, in the part frame
+    8. mesh       the refiner (where the bundle has one) corrects (s, t) from how the placed
+                  part meets the 64^3 assembly; the implicit decoder's field, coarse to fine,
+                  marching cubes, in the part frame
     9. return     vertices moved by (s, t) into the shape frame, then back to world coordinates
 
 Everything here is numpy/torch; ``session.Session`` owns the models and calls these steps.
@@ -186,24 +186,76 @@ def sample_candidates(models: Models, model: str, y: torch.Tensor, m: int,
 
 @torch.no_grad()
 def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor,
-                   assembly_vol: torch.Tensor | None = None,
-                   assembly_fine: torch.Tensor | None = None
+                   assembly_vol: torch.Tensor | None = None
                    ) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor,
                               torch.Tensor]:
     """Labels, label probabilities, (s, t), placed volumes and the voxel reconstructions
     ``[m,1,32,32,32]`` of candidate latents.
 
-    ``assembly_vol [1,1,32,32,32]``: the volume y encodes, for localisers that also see it;
-    ``assembly_fine [1,1,64,64,64]``: the assembly grid, for the placement refiner."""
+    ``assembly_vol [1,1,32,32,32]``: the volume y encodes, for localisers that also see it."""
     probs = torch.softmax(models.classifier(z), dim=1)
     vol = torch.sigmoid(models.autoencoder.decode(z))
     yy = y.expand(len(z), -1)
     asm = None if assembly_vol is None else assembly_vol.expand(len(z), -1, -1, -1, -1)
     s, t = (models.localizer(vol, yy, asm) if models.assembly_aware else models.localizer(vol))
-    if models.refiner is not None and models.assembly_aware and assembly_fine is not None:
-        s, t = models.refiner.refine(vol, assembly_fine, s, t)
     placed = frames.place_volume(vol, s, t)
     return probs.argmax(1).numpy(), probs.max(1).values.numpy(), s, t, placed, vol
+
+
+class RefinedPlacements:
+    """(s, t) of candidates as the refiner corrects them, computed for the candidates that get
+    meshed only (a few of a round's m), ``batch`` at a time down the ranking: on 2 cores it
+    costs ~15 ms a candidate, too much to spend on all m. The overlap and contact filters
+    therefore rank candidates by the head's placement, and a correction is kept only if it
+    breaks none of their rules that the head's placement kept (touching the assembly, overlap,
+    staying in the shape box): the refiner learned real parts' placements, and a generated
+    part it enlarges or moves can otherwise leave the box or its contact."""
+
+    def __init__(self, models: Models, vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor,
+                 grid: np.ndarray, asm32: np.ndarray, filters: FilterConfig, ranking: list[int],
+                 batch: int):
+        self.refiner = models.refiner if models.assembly_aware else None
+        self.vox, self.s, self.t = vox, s, t
+        self.fine = torch.from_numpy(grid)[None, None].float() if self.refiner else None
+        self.asm32, self.filters = asm32, filters
+        self.ranking, self.batch = ranking, max(1, batch)
+        self.done: dict[int, tuple[float, np.ndarray]] = {}
+        self.kept = self.rejected = 0
+
+    def _rules(self, vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> np.ndarray:
+        """[k, 3] bool: touches, overlap within the filter's limit, inside the box (+1 voxel)."""
+        sc = placement_scores(frames.place_volume(vox, s, t)[:, 0].numpy(), self.asm32,
+                              self.filters)
+        occ = vox[:, 0].numpy() >= self.filters.occupancy
+        res = occ.shape[-1]
+        inside = np.ones(len(occ), dtype=bool)
+        for k, o in enumerate(occ):
+            if not o.any():
+                continue
+            idx = np.argwhere(o)
+            lo = (idx.min(0) / res - 0.5) * float(s[k]) + t[k].numpy()
+            hi = ((idx.max(0) + 1) / res - 0.5) * float(s[k]) + t[k].numpy()
+            inside[k] = bool((lo >= -0.5 - 1 / GRID).all() and (hi <= 0.5 + 1 / GRID).all())
+        return np.stack([sc.contact, sc.overlap <= self.filters.max_overlap, inside], 1)
+
+    @torch.no_grad()
+    def __call__(self, i: int) -> tuple[float, np.ndarray]:
+        if self.refiner is None:
+            return float(self.s[i]), self.t[i].double().numpy()
+        if i not in self.done:
+            todo = [j for j in self.ranking if j not in self.done]
+            k = todo.index(i) if i in todo else 0
+            idx = [i] + [j for j in todo[k + 1:k + self.batch]]
+            vox, s0, t0 = self.vox[idx], self.s[idx], self.t[idx]
+            s1, t1 = self.refiner.refine(vox, self.fine, s0, t0)
+            before, after = self._rules(vox, s0, t0), self._rules(vox, s1, t1)
+            keep = ~(before & ~after).any(1)
+            for j, ok, a, b, c, d in zip(idx, keep, s1, t1, s0, t0):
+                self.done[j] = (float(a), b.double().numpy()) if ok else \
+                    (float(c), d.double().numpy())
+            self.kept += int(keep.sum())
+            self.rejected += int((~keep).sum())
+        return self.done[i]
 
 
 # ---- 8-9. mesh and return --------------------------------------------------------------------
@@ -344,9 +396,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     z = sample_candidates(models, model, cond.y, m, gen)                              # 4
     lap("sample", 0.2)
     asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
-    asm_fine = torch.from_numpy(cond.grid)[None, None].float()
-    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y, asm_vol,  # 5-6
-                                                           asm_fine)
+    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y, asm_vol)  # 5-6
     if label is not None:
         allowed = labels == models.labels.index(label)
     else:
@@ -371,6 +421,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     stats.kept = stats.fallback = 0
     lap("place", 0.3)
     contact = ContactField.of(cond.grid) if filters.snap_voxels > 0 else None
+    placement = RefinedPlacements(models, vox, s, t, cond.grid, asm32, filters, ranking, batch=n)
     suggestions: list[Suggestion] = []
     # Meshes of candidates that touched at 32^3 but whose decoded part stays detached after the
     # snap, or has a piece that touches nothing: handed back only if too few others mesh (at
@@ -384,7 +435,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         except MeshingError:
             stats.empty += 1
             continue
-        si, ti = float(s[i]), t[i].double().numpy()
+        si, ti = placement(i)                                                         # 8
         shift, gap, pieces = np.zeros(3), 0.0, 0
         if contact is not None:
             got = snap(contact, verts * si + ti, faces, filters.snap_voxels, filters.snap_overlap)
@@ -413,7 +464,10 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     if not suggestions:
         raise AssemblyError(f"the {model} model produced no usable part for this assembly "
                             f"(all {m} candidates decoded empty); try another seed or model")
-    return suggestions, stats.as_dict(), timings
+    out = stats.as_dict()
+    if placement.refiner is not None:  # corrections kept, and undone for breaking a rule
+        out.update(refined=placement.kept, refine_undone=placement.rejected)
+    return suggestions, out, timings
 
 
 def suggest_round(models: Models, assembly: Assembly, n: int, model: str, seed: int,
