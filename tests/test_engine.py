@@ -106,3 +106,39 @@ def test_initial_parts_and_synthesis(session):
     assert all(len(s.parts) == 3 for s in shapes)
     assert len({s.path for s in shapes}) == 4
 
+
+
+def test_rounds_place_with_the_shipped_refiner(session):
+    """The chair bundle ships a placement refiner and rounds use it on the candidates they mesh:
+    a bounded correction of the head's (s, t), undone where it would break a filter rule that
+    the head's placement kept."""
+    import torch
+
+    from diverse_parts.engine import pipeline
+    from diverse_parts.engine.models.pcn import prepare_volume
+    from diverse_parts.engine.selection import FilterConfig
+
+    models = session.models
+    assert models.refiner is not None and models.assembly_aware
+    cond = pipeline.condition_on(models, Assembly([seat()]))
+    z = pipeline.sample_candidates(models, "cimle", cond.y, 8, torch.Generator().manual_seed(0))
+    coarse = prepare_volume(cond.grid)
+    *_, s0, t0, _, vox = pipeline.name_and_place(models, z, cond.y, coarse)
+    asm32 = coarse[0, 0].numpy() >= 0.5
+    refined = pipeline.RefinedPlacements(models, vox, s0, t0, cond.grid, asm32, FilterConfig(),
+                                         list(range(8)), batch=4)
+    got = [refined(i) for i in range(8)]
+    s1 = torch.tensor([g[0] for g in got])
+    t1 = torch.tensor(np.stack([g[1] for g in got]), dtype=torch.float32)
+    assert refined.kept + refined.rejected == 8 and refined.kept > 0
+    moved = (t1 - t0).abs().amax(1) > 0
+    assert int(moved.sum()) == refined.kept
+    cfg = models.refiner.cfg
+    reach = cfg.steps * cfg.max_step
+    assert torch.all((s1 / s0).log().abs() <= reach + 1e-5)
+    assert torch.all((t1 - t0).abs() <= reach * s1.max() * np.exp(reach) + 1e-5)
+    before = refined._rules(vox, s0, t0)
+    after = refined._rules(vox, s1, t1.float())
+    assert not (before & ~after).any()  # no rule the head kept is broken by a kept correction
+    rnd = session.suggest(Assembly([seat()]), n=4, model="cimle", seed=0)
+    assert rnd.filter_stats["refined"] + rnd.filter_stats["refine_undone"] >= 4
