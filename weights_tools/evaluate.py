@@ -778,7 +778,9 @@ def spec_view(r: dict) -> dict:
                              "novelty": v.get("novelty_mean_nn_e3"),
                              "copies_pct": v.get("copy_pct")} for k, v in syn.items()}}
     if pl:
-        out["placement_failures"] = {k: v["shapes_misplaced"] for k, v in pl["heads"].items()}
+        # the two heads; the refiner's "head alone" row stays in the details
+        out["placement_failures"] = {k: v["shapes_misplaced"] for k, v in pl["heads"].items()
+                                     if k in ("assembly_aware", "geometry_only")}
     out["details"] = r
     return out
 
