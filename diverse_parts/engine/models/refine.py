@@ -44,9 +44,7 @@ def window_volume(part_vol: Tensor, assembly: Tensor, s: Tensor, t: Tensor, res:
     """The refiner's input ``[B, 3, res, res, res]`` for parts ``part_vol [B,1,R,R,R]`` (part
     frame) placed at (s, t) against ``assembly [B or 1, 1, A, A, A]`` (shape frame)."""
     xyz = window_points(s, t, res, window)
-    c = ((torch.arange(res, dtype=s.dtype, device=s.device) + 0.5) / res - 0.5) * window
-    gx, gy, gz = torch.meshgrid(c, c, c, indexing="ij")
-    own = torch.stack([gx, gy, gz], dim=-1)[None].expand(len(s), -1, -1, -1, -1)
+    own = window_points(torch.ones_like(s), torch.zeros_like(t), res, window)  # part frame
     part = _sample(part_vol, own)
     asm = _sample(assembly, xyz)
     box = (xyz.abs() <= 0.5).all(-1, keepdim=True).movedim(-1, 1).to(part.dtype)
