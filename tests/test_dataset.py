@@ -157,3 +157,17 @@ def test_corrupt_files(built, tmp_path):
         load_dataset(d)
     with pytest.raises(DatasetError, match="meta.json"):
         load_dataset(tmp_path / "nothing")
+
+
+def test_label_frequency_counts_training_shapes_only(built):
+    """What synthesis plans label sets from: per label, the fraction of *training* shapes that
+    have it (arms only on the odd boxy chairs)."""
+    from weights_tools.train import dataset_summary, label_frequency
+
+    _, _, d = built
+    train = [int(s) for s in d.meta["split"]["train"]]
+    freq = label_frequency(d)
+    assert list(freq) == d.labels
+    assert freq["seat"] == freq["back"] == freq["legs"] == 1.0
+    assert freq["arms"] == pytest.approx(sum(i % 2 for i in train) / len(train), abs=1e-4)
+    assert dataset_summary(d, "x")["label_frequency"] == freq

@@ -105,6 +105,10 @@ def test_initial_parts_and_synthesis(session):
     assert len(shapes) == 4
     assert all(len(s.parts) == 3 for s in shapes)
     assert len({s.path for s in shapes}) == 4
+    # the label plan: every training chair has a seat, a back and legs, so a 3-part chair is
+    # those (without it, a round could add arms to a chair with no legs)
+    assert session.manifest["dataset"]["label_frequency"]["legs"] == 1.0
+    assert all(sorted(p.label for p in s.parts) == ["back", "legs", "seat"] for s in shapes)
 
 
 

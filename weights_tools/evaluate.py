@@ -511,11 +511,15 @@ UNREFINED_KEYS = tuple(f"unrefined_{k}" for k in ("placement_translation_error",
                                                   "placed_iou_32"))
 
 
-def update_manifest(session, mm: dict, command: str, dataset_hash: str | None) -> None:
-    """Write re-measured model figures into the bundle's manifest "metrics" (weights
-    untouched; the file table is rebuilt and verified by load_bundle). Only from the dataset the
-    bundle was trained on: its test split is what the manifest's figures mean."""
-    want = session.manifest.get("dataset_hash")
+def update_manifest(session, mm: dict | None, command: str, ds) -> None:
+    """Write re-measured model figures (``mm``, the models section; None when it did not run)
+    into the bundle's manifest "metrics", and the training split's label frequencies into its
+    "dataset" (what automated synthesis plans label sets from). Weights untouched; the file
+    table is rebuilt and verified by load_bundle. Only from the dataset the bundle was trained
+    on: its test split is what the manifest's figures mean."""
+    from .train import label_frequency
+
+    want, dataset_hash = session.manifest.get("dataset_hash"), ds.meta.get("hash")
     if not want or dataset_hash != want:
         raise engine_weights.WeightsError(
             f"--update-manifest: the data (hash {str(dataset_hash)[:12]}) is not the dataset "
@@ -523,12 +527,15 @@ def update_manifest(session, mm: dict, command: str, dataset_hash: str | None) -
     man = dict(session.manifest)
     man.pop("models", None)
     man.pop("files", None)
-    keys = MODEL_KEYS + tuple(k for k in UNREFINED_KEYS if k in mm)
-    metrics = {k: v for k, v in man.get("metrics", {}).items() if k not in UNREFINED_KEYS}
-    man["metrics"] = {**metrics, **{k: mm[k] for k in keys}}
-    man["metrics_remeasured"] = {"keys": list(keys), "command": command}
+    man["dataset"] = {**man.get("dataset", {}), "label_frequency": label_frequency(ds)}
+    if mm is not None:
+        keys = MODEL_KEYS + tuple(k for k in UNREFINED_KEYS if k in mm)
+        metrics = {k: v for k, v in man.get("metrics", {}).items() if k not in UNREFINED_KEYS}
+        man["metrics"] = {**metrics, **{k: mm[k] for k in keys}}
+        man["metrics_remeasured"] = {"keys": list(keys), "command": command}
     engine_weights.write_manifest(session.bundle, man)
     engine_weights.load_bundle(session.bundle)
+    session.manifest = man
 
 
 def load_aware_localizer(session):
@@ -702,11 +709,10 @@ def run(args) -> dict:
     if "models" in sections:
         t0 = time.perf_counter()
         result["models"] = model_metrics(session, ds)
-        if args.update_manifest:
-            update_manifest(session, result["models"], result["command"],
-                            ds.meta.get("hash"))
-            log(f"updated {session.bundle / 'manifest.json'}")
         st.lap("models", t0)
+    if args.update_manifest:
+        update_manifest(session, result.get("models"), result["command"], ds)
+        log(f"updated {session.bundle / 'manifest.json'}")
     st.timings["total"] = time.perf_counter() - t_start
     result["timings_s"] = st.timings
     return result
@@ -828,7 +834,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    "with this budget is cached")
     p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS)
     p.add_argument("--update-manifest", action="store_true",
-                   help="with the models section: write its figures into the bundle's manifest")
+                   help="write the models section's figures (when it runs) and the training "
+                   "split's label frequencies into the bundle's manifest")
     p.add_argument("--baseline-dir", help="where the trained whole-shape baseline is cached "
                    "(default runs/<category>/baselines)")
     p.add_argument("--retrieval-pairs-per-shape", type=int, default=None)

@@ -50,8 +50,21 @@ def dataset_summary(ds, path: str) -> dict:
     split = meta.get("split", {})
     out["n_train_shapes"] = len(split.get("train", []))
     out["n_test_shapes"] = len(split.get("test", []))
+    if split.get("train") and hasattr(ds, "parts_of_shape"):
+        out["label_frequency"] = label_frequency(ds)
     out["path"] = str(path)
     return out
+
+
+def label_frequency(ds) -> dict[str, float]:
+    """Fraction of the training shapes that have each label (every chair a seat, some arms):
+    what automated synthesis grows a shape's label set from. Training split only."""
+    labels = list(ds.meta["labels"])
+    shapes = np.asarray(ds.meta["split"]["train"], np.int64)
+    have = np.zeros(len(labels))
+    for sh in shapes:
+        have[sorted({int(ds.label[p]) for p in ds.parts_of_shape(int(sh))})] += 1
+    return {lb: round(float(h / max(len(shapes), 1)), 4) for lb, h in zip(labels, have)}
 
 
 def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import pipeline
+from . import label_plan, pipeline
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
 from .pipeline import Models, Round, Suggestion
 from .selection import FilterConfig
@@ -202,24 +202,40 @@ class Session:
                    resolution: int = 64) -> list[SynthesizedShape]:
         """The paper's iterative loop with automated selection: one initial part, then
         ``iterations`` rounds; each shape so far grows into ``branching`` shapes per round
-        (suggestions drawn farthest-point, so branches differ). A shape stops growing when a
-        round offers only labels it already has. Returns every leaf shape."""
+        (suggestions drawn farthest-point, so branches differ).
+
+        The labels the shape grows are planned first (``label_plan``): ``1 + iterations`` of
+        them (at most every label), drawn from the training split's label frequencies, so a
+        3-part chair is a seat, a back and legs. Each round asks for one planned label the shape
+        lacks; a shape stops growing when it has them all. Bundles without recorded
+        frequencies let each round take any missing label, and stop a shape when a round
+        offers only labels it already has. Returns every leaf shape."""
         if iterations < 0 or branching < 1:
             raise AssemblyError("iterations must be >= 0 and branching >= 1")
         start = self.initial_parts(1, seed, start_label or self.labels[0],
                                    resolution=resolution)[0]
+        freq = label_plan.frequency_of(self.manifest)
+        plan = None if freq is None else label_plan.label_set(
+            start.label, 1 + iterations, freq, np.random.default_rng([seed, 1]))
         frame = Frame((0.0, 0.0, 0.0), 1.0)
         leaves = [SynthesizedShape([start], ())]
         for it in range(iterations):
             grown = []
             for k, leaf in enumerate(leaves):
-                asm = Assembly([p.as_part() for p in leaf.parts], frame)
+                present = {p.label for p in leaf.parts}
                 step_seed = int(np.random.SeedSequence([seed, it, k]).generate_state(1)[0])
+                label = None
+                if plan is not None:
+                    label = label_plan.next_label(plan, present, np.random.default_rng(step_seed))
+                    if label is None:  # the plan is complete
+                        grown.append(leaf)
+                        continue
+                asm = Assembly([p.as_part() for p in leaf.parts], frame)
                 rnd = pipeline.suggest_round(self.models, asm, branching, model, step_seed,
-                                             resolution=resolution, filters=self.filters)
+                                             label=label, resolution=resolution,
+                                             filters=self.filters)
                 # A part whose label the shape already has (a second set of legs) means no
                 # candidate offered what it lacks: the shape is complete (3-part chairs exist).
-                present = {p.label for p in leaf.parts}
                 new = [sug for sug in rnd.suggestions if sug.label not in present]
                 if not new:
                     grown.append(leaf)
