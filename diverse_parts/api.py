@@ -65,7 +65,7 @@ def check_model(sess: Session, model: str) -> None:
 
 def typical_parts(sess: Session) -> int:
     """Typical part count: the bundle's part-count histogram when it has one, else the table."""
-    hist = sess.manifest.get("part_count_histogram")
+    hist = (sess.manifest.get("dataset") or {}).get("part_count_histogram")
     if isinstance(hist, dict) and hist:
         return int(max(hist, key=lambda k: hist[k]))
     return TYPICAL_PARTS.get(sess.category, len(sess.labels))

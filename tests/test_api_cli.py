@@ -202,3 +202,16 @@ def test_bad_inputs_fail_clearly_and_leave_nothing(runs, tmp_path, capsys):
         api.generate_shapes("sofa")
     with pytest.raises(api.AssemblyError, match="unknown suggestion model"):
         api.generate_shapes("chair", model="nope")
+
+
+def test_typical_parts_is_the_bundles_most_common_part_count():
+    sess = api.session("chair")
+    hist = sess.manifest["dataset"]["part_count_histogram"]
+    assert api.typical_parts(sess) == int(max(hist, key=hist.get))
+    saved = sess.manifest
+    try:  # a bundle whose data has mostly 3-part shapes: 3, not the category table's 4
+        sess.manifest = {**saved, "dataset": {**saved["dataset"],
+                                              "part_count_histogram": {"3": 9, "4": 1}}}
+        assert api.typical_parts(sess) == 3
+    finally:
+        sess.manifest = saved
