@@ -68,6 +68,10 @@ def test_suggestions_snap_onto_the_seat_and_can_be_told_not_to():
     v, f = cube(size=1.0)
     seat = PartMesh(v * (0.45, 0.42, 0.07) + (0.0, 0.0, -0.02), f, name="seat")
     on, off = Session("chair"), Session("chair", filters=FilterConfig(snap_voxels=0))
+    # The snap is the last resort after the refiner; with the v7 refiner no suggestion on this
+    # seat needs it (24 rounds), so these rounds place with the head alone, as a bundle
+    # without a refiner does.
+    on.models.refiner = off.models.refiner = None
     moved_any, rounds = False, 0
     # Better-placed weights need the snap less often (the v4 chair cIMLE: one seed in 12), so
     # look over PSNs and seeds until a suggestion was moved; every round checks the invariants.
