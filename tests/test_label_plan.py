@@ -27,7 +27,7 @@ def test_sets_are_drawn_by_their_training_frequencies():
     # with a and b always present, the third label is c or d in proportion p_c (1-p_d) : p_d (1-p_c)
     freq = {"a": 1.0, "b": 1.0, "c": 0.8, "d": 0.2}
     got = draws("a", 3, freq, 400)
-    assert set(got) == {("a", "b", "c"), ("a", "b", "d")} or set(got) == {("a", "b", "c")}
+    assert set(got) <= {("a", "b", "c"), ("a", "b", "d")}
     want = 0.8 * 0.8 / (0.8 * 0.8 + 0.2 * 0.2)  # 0.94
     assert got[("a", "b", "c")] / 400 == pytest.approx(want, abs=0.04)
     # two optional labels of equal frequency: both sets occur

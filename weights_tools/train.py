@@ -60,7 +60,7 @@ def label_frequency(ds) -> dict[str, float]:
     """Fraction of the training shapes that have each label (every chair a seat, some arms):
     what automated synthesis grows a shape's label set from. Training split only."""
     labels = list(ds.meta["labels"])
-    shapes = np.asarray(ds.meta["split"]["train"], np.int64)
+    shapes = ds.train_shapes
     have = np.zeros(len(labels))
     for sh in shapes:
         have[sorted({int(ds.label[p]) for p in ds.parts_of_shape(int(sh))})] += 1
