@@ -533,9 +533,8 @@ def update_manifest(session, mm: dict | None, command: str, ds) -> None:
         metrics = {k: v for k, v in man.get("metrics", {}).items() if k not in UNREFINED_KEYS}
         man["metrics"] = {**metrics, **{k: mm[k] for k in keys}}
         man["metrics_remeasured"] = {"keys": list(keys), "command": command}
-    engine_weights.write_manifest(session.bundle, man)
+    session.manifest = engine_weights.write_manifest(session.bundle, man)
     engine_weights.load_bundle(session.bundle)
-    session.manifest = man
 
 
 def load_aware_localizer(session):
