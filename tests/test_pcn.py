@@ -347,3 +347,50 @@ def test_refiner_stage_on_toy_data(tmp_path):
     export.export(tmp_path, tmp_path / "bundle", "chair", require=("pcn", "localizer"))
     b = weights.load_bundle(tmp_path / "bundle")
     assert b["modules"]["refiner"].cfg.res == 16
+
+
+def test_unpacked_bundle_warm_starts_the_refiner(tmp_path):
+    """``export --unpack`` turns a bundle back into a run folder whose re-export holds the same
+    model files; the refiner's warm start goes on from the bundle's refiner (at learning rate 0
+    it stays exactly that model), and records where it started."""
+    from diverse_parts.engine import weights
+    from diverse_parts.engine.models.config import PCNTrainConfig, RefinerConfig
+    from weights_tools import export, train_pcn
+    from weights_tools.train_refiner import RefinerTrainConfig, train_refiner
+
+    data = train_pcn.prepare_data(_ToyDataset())
+    run = tmp_path / "run"
+    train_pcn.train_pcn(
+        run, data, ae_cfg=AutoencoderConfig(channels=(4, 8, 8, 16), latent_dim=16),
+        loc_cfg=LocalizerConfig(channels=(4, 4, 8, 8), hidden=(16,), latent_dim=16),
+        tcfg=PCNTrainConfig(epochs=1, batch_size=12), eval_every=0, progress=False)
+    tcfg = RefinerTrainConfig(epochs=2, batch_size=6)
+    m = train_refiner(run, data, cfg=RefinerConfig(res=16, channels=(4, 8, 8, 8), hidden=(16,)),
+                      tcfg=tcfg, progress=False)
+    man = export.export(run, tmp_path / "bundle", "chair", require=("pcn", "localizer"))
+
+    again = tmp_path / "again"
+    export.unpack(tmp_path / "bundle", again)
+    with pytest.raises(SystemExit, match="not empty"):
+        export.unpack(tmp_path / "bundle", again)
+    man2 = export.export(again, tmp_path / "bundle2", "chair", require=("pcn", "localizer"))
+    assert man2["files"] == man["files"] and man2["models"] == man["models"]
+    assert man2["metrics"]["placed_iou"] == m["placed_iou"]
+
+    frozen = train_refiner(again, data, tcfg=tcfg, progress=False, warm_start=0.0)
+    shipped = weights.load_module(tmp_path / "bundle", "refiner")
+    kept = weights.load_module(again / "weights", "refiner")
+    # lr 0: every weight is the bundle's (only batch-norm statistics follow the data)
+    for (k, a), (_, b) in zip(shipped.named_parameters(), kept.named_parameters()):
+        assert torch.equal(a, b), k
+    assert frozen["placed_iou"] == pytest.approx(m["placed_iou"], abs=0.02)
+    rec = json.loads((again / "weights" / "refiner.json").read_text())
+    assert rec["extra"]["train"]["warm_start"]["sha256"] == man["files"]["refiner.safetensors"]
+    assert rec["config"]["res"] == 16  # the bundle's architecture, not the default
+
+    moved = train_refiner(again, data, tcfg=tcfg, progress=False, warm_start=1.0)
+    trained = weights.load_module(again / "weights", "refiner")
+    assert any(not torch.equal(a, b) for a, b in zip(shipped.parameters(), trained.parameters()))
+    assert set(moved) == set(m)
+    with pytest.raises(SystemExit, match="nothing to warm-start"):
+        train_refiner(tmp_path / "empty", data, tcfg=tcfg, progress=False, warm_start=0.5)

@@ -64,12 +64,40 @@ def export(run: str | Path, out: str | Path, category: str | None = None,
     return man
 
 
+def unpack(bundle: str | Path, run: str | Path) -> dict:
+    """The inverse of ``export``: a run folder holding a bundle's models (verified), dataset
+    summary, training times and metrics, so that a stage (the refiner's ``--warm-start``) can
+    go on from shipped weights when the original run folder is gone."""
+    bundle, run = Path(bundle), Path(run)
+    info = json.loads((bundle / weights.MANIFEST).read_text())
+    wdir = run / "weights"
+    if wdir.exists() and any(wdir.iterdir()):
+        raise SystemExit(f"{wdir} is not empty: unpack into a new run folder")
+    wdir.mkdir(parents=True, exist_ok=True)
+    for name in sorted(info["models"]):
+        weights.load_module(bundle, name)  # verifies its sha256 and config
+        shutil.copy2(bundle / f"{name}.safetensors", wdir / f"{name}.safetensors")
+        shutil.copy2(bundle / f"{name}.json", wdir / f"{name}.json")
+    (run / "dataset.json").write_text(json.dumps(info.get("dataset", {}), indent=2))
+    (run / "timings.json").write_text(json.dumps(info.get("training_seconds", {}), indent=2,
+                                                 sort_keys=True))
+    # one "stage" holding the bundle's metrics: stages trained later override their own keys
+    (run / "metrics.json").write_text(json.dumps({"bundle": info.get("metrics", {})}, indent=2))
+    return info
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m weights_tools export")
     ap.add_argument("--run", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--category", default=None)
+    ap.add_argument("--unpack", action="store_true",
+                    help="the other way: make run folder --run from bundle --out")
     a = ap.parse_args(argv)
+    if a.unpack:
+        info = unpack(a.out, a.run)
+        print(f"unpacked {sorted(info['models'])} from {a.out} into {a.run}")
+        return 0
     man = export(a.run, a.out, a.category)
     print(f"exported {sorted(man['models'])} to {a.out} ({man['bytes'] / 2**20:.2f} MiB)")
     return 0

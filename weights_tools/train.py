@@ -68,7 +68,8 @@ def label_frequency(ds) -> dict[str, float]:
 
 
 def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,
-               epochs_scale: float, data_path: str = "") -> dict:
+               epochs_scale: float, data_path: str = "", warm_start: float | None = None
+               ) -> dict:
     """Run ``stages`` in order on a loaded dataset; returns {stage: metrics}."""
     from weights_tools import train_pcn
 
@@ -92,7 +93,8 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
         elif stage == "refiner":
             from weights_tools.train_refiner import train_refiner
 
-            results[stage] = train_refiner(out, data, device, seed, epochs_scale)
+            results[stage] = train_refiner(out, data, device, seed, epochs_scale,
+                                           warm_start=warm_start)
         elif stage == "decoder":
             try:
                 samples = (train_pcn._get(ds, "parts", "sample_points"),
@@ -118,7 +120,11 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             results[stage] = train_prior(out, ds, device)
         else:
             raise ValueError(f"unknown stage {stage}")
-        _record_timing(out, stage, time.time() - t0)
+        seconds = time.time() - t0
+        if stage == "refiner" and warm_start is not None:  # training went on from earlier time
+            p = out / "timings.json"
+            seconds += json.loads(p.read_text()).get("refiner", 0.0) if p.is_file() else 0.0
+        _record_timing(out, stage, seconds)
         print(f"[{stage}] done in {time.time() - t0:.1f} s: {results[stage]}")
     return results
 
@@ -134,6 +140,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--epochs-scale", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--warm-start", type=float, default=None, metavar="LR_SCALE",
+                    help="refiner stage: go on training the run's trained refiner for another "
+                         "cosine schedule, from LR_SCALE times the base learning rate")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     if a.device == "cuda" and not torch.cuda.is_available():
@@ -148,5 +157,5 @@ def main(argv: list[str]) -> int:
         return 2
     stages = list(STAGES) if a.stage == "all" else [a.stage]
     run_stages(Path(a.out), ds, stages, [k for k in a.psn.split(",") if k], a.device, a.seed,
-               a.epochs_scale, a.data)
+               a.epochs_scale, a.data, warm_start=a.warm_start)
     return 0

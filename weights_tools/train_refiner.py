@@ -102,13 +102,32 @@ def _noisy(s: torch.Tensor, t: torch.Tensor, tcfg: RefinerTrainConfig, g: torch.
     return s_in, t_in
 
 
+def _warm_start(run_dir: Path, lr_scale: float) -> tuple[PlacementRefiner, dict]:
+    """The run's trained refiner, to go on training from (a warm restart of the cosine
+    schedule at ``lr_scale`` of the base rate), and what to record about where it started."""
+    wdir = run_dir / "weights"
+    if not (wdir / "refiner.safetensors").is_file():
+        raise SystemExit(f"{wdir}/refiner.safetensors: nothing to warm-start from")
+    rec = json.loads((wdir / "refiner.json").read_text())
+    model = weights.load_module(wdir, "refiner")
+    prior = (rec.get("extra") or {}).get("train", {})
+    return model, {"sha256": rec["sha256"], "lr_scale": lr_scale, "history": prior}
+
+
 def train_refiner(run_dir: str | Path, data: PartData, device: str = "cpu", seed: int = 0,
                   epochs_scale: float = 1.0, cfg: RefinerConfig | None = None,
-                  tcfg: RefinerTrainConfig | None = None, progress: bool = True) -> dict:
+                  tcfg: RefinerTrainConfig | None = None, progress: bool = True,
+                  warm_start: float | None = None) -> dict:
+    """Train (or with ``warm_start``, a learning-rate scale, go on training the run's own
+    refiner for another schedule) and save it to ``<run>/weights``; returns test metrics."""
     run_dir = Path(run_dir)
-    cfg = cfg or RefinerConfig()
     tcfg = tcfg or RefinerTrainConfig()
     epochs = max(1, round(tcfg.epochs * epochs_scale))
+    warm = None
+    if warm_start is not None:
+        start_model, warm = _warm_start(run_dir, warm_start)
+        cfg = start_model.cfg  # the architecture it was trained with
+    cfg = cfg or RefinerConfig()
     ae, aware = _load_heads(run_dir, device)
     t0 = time.time()
     recs = reconstructions(ae, data, data.train, device)
@@ -117,10 +136,16 @@ def train_refiner(run_dir: str | Path, data: PartData, device: str = "cpu", seed
     print(f"[refiner] reconstructions and head placements of {len(data.train)} train parts "
           f"in {time.time() - t0:.1f} s", flush=True)
     torch.manual_seed(seed)
-    model = PlacementRefiner(cfg).to(device)
-    opt = torch.optim.Adam(model.parameters(), tcfg.lr)
+    model = PlacementRefiner(cfg)
+    if warm is not None:
+        model.load_state_dict({k: v.float() for k, v in start_model.state_dict().items()})
+    model = model.to(device)
+    lr = tcfg.lr * (warm_start if warm is not None else 1.0)
+    opt = torch.optim.Adam(model.parameters(), lr)
     stage_cfg = {"refiner": cfg.to_dict(), "train": tcfg.to_dict(), "epochs": epochs,
                  "seed": seed}
+    if warm is not None:
+        stage_cfg["warm_start"] = warm
     ckpt_path = run_dir / "ckpt" / "refiner.pt"
     state = _load_ckpt(ckpt_path, stage_cfg)
     start = 0
@@ -142,7 +167,7 @@ def train_refiner(run_dir: str | Path, data: PartData, device: str = "cpu", seed
                    desc=f"refiner {epoch + 1}/{epochs}", leave=False, disable=not progress)
         for b, i in enumerate(bar):
             f = 0.5 * (1 + math.cos(math.pi * (epoch + b / steps_per_epoch) / epochs))
-            opt.param_groups[0]["lr"] = tcfg.lr * f
+            opt.param_groups[0]["lr"] = lr * f
             k = torch.as_tensor([pos[int(p)] for p in i])
             s, t = data.scale[i], data.translation[i]
             s_in, t_in = _noisy(s, t, tcfg, g)
