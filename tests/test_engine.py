@@ -111,6 +111,15 @@ def test_initial_parts_and_synthesis(session):
     assert all(sorted(p.label for p in s.parts) == ["back", "legs", "seat"] for s in shapes)
 
 
+def test_a_round_can_ask_for_any_of_several_labels(session):
+    rnd = session.suggest(Assembly([seat()]), n=6, seed=3, label=("back", "legs"))
+    assert rnd.label == ("back", "legs")
+    assert {s.label for s in rnd.suggestions} <= {"back", "legs"}
+    assert {s.label for s in session.suggest(Assembly([seat()]), n=3, seed=3,
+                                             label="arms").suggestions} == {"arms"}
+    with pytest.raises(AssemblyError, match="unknown part label 'wings'"):
+        session.suggest(Assembly([seat()]), n=2, label=["back", "wings"])
+
 
 def test_rounds_place_with_the_shipped_refiner(session):
     """The chair bundle ships a placement refiner and rounds use it on the candidates they mesh:

@@ -37,13 +37,11 @@ def test_sets_are_drawn_by_their_training_frequencies():
         label_plan.label_set("z", 2, CHAIR, np.random.default_rng(0))
 
 
-def test_next_label_is_a_missing_planned_label():
+def test_missing_lists_the_planned_labels_still_to_grow():
     plan = ("seat", "back", "legs")
-    rng = np.random.default_rng(0)
-    seen = {label_plan.next_label(plan, {"seat"}, np.random.default_rng(k)) for k in range(20)}
-    assert seen == {"back", "legs"}
-    assert label_plan.next_label(plan, {"seat", "back"}, rng) == "legs"
-    assert label_plan.next_label(plan, {"seat", "back", "legs", "arms"}, rng) is None
+    assert label_plan.missing(plan, {"seat"}) == ("back", "legs")  # either may come next
+    assert label_plan.missing(plan, {"legs", "seat"}) == ("back",)
+    assert label_plan.missing(plan, {"seat", "back", "legs", "arms"}) == ()
 
 
 def test_frequency_of_manifest():

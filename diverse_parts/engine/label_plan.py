@@ -3,7 +3,8 @@
 Without a plan, each synthesis round takes whatever label the PSN's first usable candidate has,
 so a 3-part chair can come out as seat + back + arms with no legs (9 of 40 chair syntheses did,
 session 8). The plan draws the shape's whole label set first, from how often each label occurs
-in the training split, and the rounds then grow exactly those labels.
+in the training split, and the rounds then grow exactly those labels, each round taking
+whichever missing one the PSN's candidates offer.
 """
 from __future__ import annotations
 
@@ -39,10 +40,12 @@ def label_set(start: str, size: int, frequency: Mapping[str, float],
     return tuple(lb for lb in labels if lb in chosen)
 
 
-def next_label(plan: Sequence[str], present: set[str], rng: np.random.Generator) -> str | None:
-    """One of the plan's labels the shape still lacks (uniformly), or None when it has them all."""
-    todo = [lb for lb in plan if lb not in present]
-    return todo[int(rng.integers(len(todo)))] if todo else None
+def missing(plan: Sequence[str], present: set[str]) -> tuple[str, ...]:
+    """The plan's labels the shape still lacks, in plan order (empty when it has them all).
+
+    A round asks for any of them, not one drawn in advance: the PSN's candidates then choose
+    the order (legs or a back on a bare seat, not arms; wings before engines)."""
+    return tuple(lb for lb in plan if lb not in present)
 
 
 def frequency_of(manifest: Mapping) -> dict[str, float] | None:

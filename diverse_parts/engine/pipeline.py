@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -78,7 +78,7 @@ class Round:
     seed: int
     filter_stats: dict
     timings: dict
-    label: str | None = None
+    label: str | tuple[str, ...] | None = None  # what the round asked for
     resolution: int = 64
     rerolls: int = 0
     excluded: list[np.ndarray] = field(default_factory=list)  # latents never to return
@@ -367,15 +367,19 @@ def classify_parts(models: Models, assembly: Assembly, tris: list[np.ndarray],
 
 
 def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
-            label: str | None = None, resolution: int = 64,
+            label: str | Sequence[str] | None = None, resolution: int = 64,
             filters: FilterConfig | None = None, oversample: int = 4,
             existing: list[np.ndarray] | None = None, exclude: list[np.ndarray] | None = None,
             progress: Progress = _no_progress) -> tuple[list[Suggestion], dict, dict]:
-    """Steps 4-9: n suggestions for a condition; returns (suggestions, filter stats, timings)."""
+    """Steps 4-9: n suggestions for a condition; returns (suggestions, filter stats, timings).
+
+    ``label``: only parts the classifier names so (or any of a sequence of labels)."""
     validate_n(n)
-    if label is not None and label not in models.labels:
-        raise AssemblyError(f"unknown part label {label!r}; this category has "
-                            f"{', '.join(models.labels)}")
+    wanted = None if label is None else (label,) if isinstance(label, str) else tuple(label)
+    for lb in wanted or ():
+        if lb not in models.labels:
+            raise AssemblyError(f"unknown part label {lb!r}; this category has "
+                                f"{', '.join(models.labels)}")
     if resolution not in (64, 128):
         raise AssemblyError(f"mesh resolution must be 64 or 128, got {resolution!r}")
     filters = filters or FilterConfig()
@@ -397,8 +401,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     lap("sample", 0.2)
     asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
     labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y, asm_vol)  # 5-6
-    if label is not None:
-        allowed = labels == models.labels.index(label)
+    if wanted is not None:
+        allowed = np.isin(labels, [models.labels.index(lb) for lb in wanted])
     else:
         # A second seat or body is rarely wanted: prefer labels the assembly lacks.
         missing = [models.labels.index(lb) for lb in models.labels
@@ -471,7 +475,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
 
 
 def suggest_round(models: Models, assembly: Assembly, n: int, model: str, seed: int,
-                  label: str | None = None, resolution: int = 64,
+                  label: str | Sequence[str] | None = None, resolution: int = 64,
                   filters: FilterConfig | None = None,
                   exclude: list[np.ndarray] | None = None,
                   progress: Progress = _no_progress) -> Round:
@@ -481,5 +485,6 @@ def suggest_round(models: Models, assembly: Assembly, n: int, model: str, seed: 
     suggestions, stats, timings = propose(models, cond, n, model, seed, label, resolution,
                                           filters, exclude=exclude, progress=progress)
     timings = {**cond.timings, **timings}
+    label = label if label is None or isinstance(label, str) else tuple(label)
     return Round(suggestions, cond, model, int(seed), stats, timings, label, resolution,
                  excluded=list(exclude or []))

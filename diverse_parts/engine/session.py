@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -116,9 +117,10 @@ class Session:
     # -- suggestions -----------------------------------------------------------------------
 
     def suggest(self, assembly: Assembly, n: int = 4, model: str = "cimle", seed: int = 0,
-                label: str | None = None, resolution: int = 64,
+                label: str | Sequence[str] | None = None, resolution: int = 64,
                 progress: pipeline.Progress | None = None) -> Round:
-        """n suggestions complementing ``assembly``; the frame is estimated once and kept."""
+        """n suggestions complementing ``assembly`` (only parts labelled ``label``, or any of
+        several labels); the frame is estimated once and kept."""
         rnd = pipeline.suggest_round(self.models, assembly, n, model, seed, label, resolution,
                                      self.filters, progress=progress or pipeline._no_progress)
         assembly.frame = rnd.frame
@@ -206,8 +208,8 @@ class Session:
 
         The labels the shape grows are planned first (``label_plan``): ``1 + iterations`` of
         them (at most every label), drawn from the training split's label frequencies, so a
-        3-part chair is a seat, a back and legs. Each round asks for one planned label the shape
-        lacks; a shape stops growing when it has them all. Bundles without recorded
+        3-part chair is a seat, a back and legs. Each round asks for any planned label the shape
+        lacks (the PSN's candidates pick which); a shape stops growing when it has them all. Bundles without recorded
         frequencies let each round take any missing label, and stop a shape when a round
         offers only labels it already has. Returns every leaf shape."""
         if iterations < 0 or branching < 1:
@@ -226,8 +228,8 @@ class Session:
                 step_seed = int(np.random.SeedSequence([seed, it, k]).generate_state(1)[0])
                 label = None
                 if plan is not None:
-                    label = label_plan.next_label(plan, present, np.random.default_rng(step_seed))
-                    if label is None:  # the plan is complete
+                    label = label_plan.missing(plan, present)
+                    if not label:  # the plan is complete
                         grown.append(leaf)
                         continue
                 asm = Assembly([p.as_part() for p in leaf.parts], frame)
