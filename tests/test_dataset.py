@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from tests.meshes import cube
-from weights_tools.dataset import (DatasetError, iou, load_dataset, place_grid, preprocess)
+from weights_tools.dataset import (DatasetError, content_hash, iou, load_dataset, place_grid,
+                                   preprocess)
 from weights_tools.shapes import Part, Shape
 
 
@@ -44,6 +45,26 @@ def test_same_seed_same_bytes(built, tmp_path):
     assert s2.hash == summary.hash
     for f in ("parts.npz", "shapes.npz", "meshes.npz", "fractions.npz", "meta.json"):
         assert (a / f).read_bytes() == (tmp_path / f).read_bytes(), f
+
+
+def test_hash_is_of_the_arrays_not_the_zip_files(built, tmp_path):
+    """The same arrays in a differently written file (another zip time or compression) keep
+    the hash; a changed value changes it."""
+    import shutil
+
+    a, summary, _ = built
+    assert content_hash(a) == summary.hash
+    b = tmp_path / "b"
+    shutil.copytree(a, b)
+    with np.load(a / "shapes.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(b / "shapes.npz", **arrays)  # uncompressed: other bytes, same content
+    assert (b / "shapes.npz").read_bytes() != (a / "shapes.npz").read_bytes()
+    assert content_hash(b) == summary.hash
+    arrays["part_ptr"] = arrays["part_ptr"].copy()
+    arrays["part_ptr"][-1] += 1
+    np.savez(b / "shapes.npz", **arrays)
+    assert content_hash(b) != summary.hash
 
 
 def test_labels_and_counts(built):

@@ -249,12 +249,17 @@ def _split(n: int, seed: int) -> tuple[list[int], list[int]]:
     return sorted(map(int, perm[n_test:])), sorted(map(int, perm[:n_test]))
 
 
-def _sha256(paths: Sequence[Path]) -> str:
+def content_hash(out_dir: str | Path) -> str:
+    """sha256 of the dataset's arrays (file, array name, dtype, shape, bytes, in order), not of
+    the .npz files: those are zips that store the time they were written, so regenerating the
+    same data (same generator, same seed) gave another file hash."""
     h = hashlib.sha256()
-    for p in paths:
-        with open(p, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
+    for name in _FILES:
+        with np.load(Path(out_dir) / name, allow_pickle=False) as z:
+            for key in sorted(z.files):
+                a = np.ascontiguousarray(z[key])
+                h.update(f"{name}/{key}:{a.dtype.str}:{a.shape}".encode())
+                h.update(a.tobytes())
     return h.hexdigest()
 
 
@@ -301,7 +306,7 @@ def write_dataset(records: Sequence[ShapeRecord], category: str, labels: Sequenc
     label_counts = {l: int(lc.get(l, 0)) for l in labels}
     hist = Counter(len(r.parts) for r in records)
     histogram = {str(k): int(hist[k]) for k in sorted(hist)}
-    digest = _sha256([out / f for f in _FILES])
+    digest = content_hash(out)
     meta = {"format_version": FORMAT_VERSION, "category": category, "labels": list(labels),
             "resolution": int(resolution), "samples_per_part": int(samples),
             "surface_points": SURFACE_POINTS, "fine_resolution": FINE_RESOLUTION,
