@@ -208,10 +208,11 @@ class Session:
 
         The labels the shape grows are planned first (``label_plan``): ``1 + iterations`` of
         them (at most every label), drawn from the training split's label frequencies, so a
-        3-part chair is a seat, a back and legs. Each round asks for any planned label the shape
-        lacks (the PSN's candidates pick which); a shape stops growing when it has them all. Bundles without recorded
-        frequencies let each round take any missing label, and stop a shape when a round
-        offers only labels it already has. Returns every leaf shape."""
+        3-part chair is a seat, a back and legs. Each round asks for any planned label the
+        shape lacks (the PSN's candidates pick which); a shape stops growing when it has them
+        all. Bundles without recorded frequencies let each round take any missing label, and
+        stop a shape when a round offers only labels it already has. Returns every leaf
+        shape."""
         if iterations < 0 or branching < 1:
             raise AssemblyError("iterations must be >= 0 and branching >= 1")
         start = self.initial_parts(1, seed, start_label or self.labels[0],
