@@ -11,13 +11,20 @@ from diverse_parts.engine.models.prior import LatentPrior, PriorConfig
 from weights_tools.train_psn import encode_grids, load_encoder
 
 
-def train_prior(run_dir: str | Path, ds, device: str = "cpu") -> dict:
+def train_prior(run_dir: str | Path, ds, device: str = "cpu", placement: bool = True) -> dict:
+    """Fit the prior on the train split's codes (and, with ``placement``, their placements in
+    their shapes: initial parts then sit where real ones do, at their real spread)."""
     run_dir = Path(run_dir)
     encode = load_encoder(run_dir, device)
     parts = np.asarray(ds.split_parts("train"))
     z = encode_grids(encode, lambda idx: ds.part_grids(parts[idx]), len(parts), desc="prior")
     labels = torch.as_tensor(np.asarray(ds.label)[parts].astype(np.int64))
-    prior = LatentPrior(PriorConfig(latent_dim=z.shape[1], num_labels=len(ds.labels)))
-    prior.fit(z.cpu().float(), labels)
+    prior = LatentPrior(PriorConfig(latent_dim=z.shape[1], num_labels=len(ds.labels),
+                                    placement=placement))
+    scale = translation = None
+    if placement:
+        scale = torch.as_tensor(np.asarray(ds.scale)[parts], dtype=torch.float32)
+        translation = torch.as_tensor(np.asarray(ds.translation)[parts], dtype=torch.float32)
+    prior.fit(z.cpu().float(), labels, scale, translation)
     weights.save_module(run_dir / "weights", "prior", prior, prior.config)
-    return {"prior_parts": int(len(parts))}
+    return {"prior_parts": int(len(parts)), "prior_placement": bool(placement)}

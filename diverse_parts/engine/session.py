@@ -177,7 +177,9 @@ class Session:
     def initial_parts(self, n: int = 4, seed: int = 0, label: str | None = None,
                       frame: Frame | None = None, resolution: int = 64,
                       progress: pipeline.Progress | None = None) -> list[Suggestion]:
-        """Starting parts sampled from the learned latent space (per-label Gaussian prior)."""
+        """Starting parts sampled from the learned latent space (per-label Gaussian prior), placed
+        where the prior draws them (bundles whose prior models placement) or where the
+        geometry-only head puts them."""
         pipeline.validate_n(n)
         if self.prior is None:
             raise WeightsError(f"{self.bundle}: the bundle has no latent prior for initial parts")
@@ -186,9 +188,11 @@ class Session:
                                 f"{', '.join(self.labels)}")
         frame = frame or Frame((0.0, 0.0, 0.0), 1.0)
         gen = torch.Generator().manual_seed(int(seed))
-        z, labels = self.prior.sample(n, gen, None if label is None else self.labels.index(label))
+        z, labels, placed = self.prior.sample_placed(
+            n, gen, None if label is None else self.labels.index(label))
         vol = torch.sigmoid(self.models.autoencoder.decode(z))
-        s, t = self.models.localizer_geometry(vol)
+        # a placement prior draws where the part sits; older bundles regress it from the part
+        s, t = placed if placed is not None else self.models.localizer_geometry(vol)
         out = []
         progress = progress or pipeline._no_progress
         for i in range(n):

@@ -3,6 +3,12 @@
 Fitted on the training parts' encoder codes (mean and a Cholesky factor of the covariance per
 label, plus label frequencies), so ``initial_parts`` draws new parts from the learned latent
 space rather than copying training parts.
+
+With ``placement``, the Gaussian is joint over the code and the part's placement in its shape
+(log s, t): an initial part's placement is then drawn with it, from the placement's
+distribution given the code, instead of being regressed from the part alone. A seat alone does
+not say how high the chair puts it; regressing it gave every synthesized chair a seat near the
+mean height (session 9: seat-centre height spread 0.06 against the test chairs' 0.15).
 """
 from __future__ import annotations
 
@@ -18,28 +24,45 @@ from .config import ConfigBase
 class PriorConfig(ConfigBase):
     latent_dim: int = 128
     num_labels: int = 4
-    temperature: float = 0.8  # < 1 keeps samples nearer the typical part
+    temperature: float = 0.8  # < 1 keeps samples nearer the typical part (the code's noise only)
+    placement: bool = False  # also model (log s, tx, ty, tz) jointly with the code
+
+    @property
+    def dim(self) -> int:
+        return self.latent_dim + (4 if self.placement else 0)
 
 
 class LatentPrior(nn.Module):
     def __init__(self, config: PriorConfig | None = None):
         super().__init__()
         self.config = c = config or PriorConfig()
-        self.register_buffer("mean", torch.full((c.num_labels, c.latent_dim), 0.5))
-        self.register_buffer("chol", torch.eye(c.latent_dim).repeat(c.num_labels, 1, 1) * 0.01)
+        self.register_buffer("mean", torch.full((c.num_labels, c.dim), 0.5))
+        self.register_buffer("chol", torch.eye(c.dim).repeat(c.num_labels, 1, 1) * 0.01)
         self.register_buffer("weight", torch.full((c.num_labels,), 1.0 / c.num_labels))
 
     @torch.no_grad()
-    def fit(self, z: torch.Tensor, labels: torch.Tensor) -> "LatentPrior":
+    def fit(self, z: torch.Tensor, labels: torch.Tensor, scale: torch.Tensor | None = None,
+            translation: torch.Tensor | None = None) -> "LatentPrior":
+        """Fit on codes ``z [n, D]`` with ``labels [n]`` (and, with ``placement``, each part's
+        ``scale [n]`` and ``translation [n, 3]`` in its shape)."""
         c = self.config
+        if c.placement:
+            if scale is None or translation is None:
+                raise ValueError("a placement prior needs the parts' scale and translation")
+            z = torch.cat([z, scale.reshape(-1, 1).log(), translation.reshape(-1, 3)], 1)
+        dim = z.shape[1]
         for k in range(c.num_labels):
             zk = z[labels == k].double()
             if len(zk) == 0:
                 self.weight[k] = 0.0
                 continue
             self.mean[k] = zk.mean(0).float()
-            cov = torch.cov(zk.T) if len(zk) > 1 else torch.zeros(c.latent_dim, c.latent_dim)
-            cov = cov + 1e-4 * torch.eye(c.latent_dim, dtype=cov.dtype)
+            cov = torch.cov(zk.T) if len(zk) > 1 else torch.zeros(dim, dim, dtype=zk.dtype)
+            # jitter keeps the factor defined; far smaller on the placement dims, where real
+            # spreads are small (a chair's seat is centred in x to 0.004)
+            jitter = torch.full((dim,), 1e-4, dtype=cov.dtype)
+            jitter[c.latent_dim:] = 1e-6
+            cov = cov + torch.diag(jitter)
             self.chol[k] = torch.linalg.cholesky(cov).float()
             self.weight[k] = float(len(zk)) / len(z)
         return self
@@ -48,11 +71,28 @@ class LatentPrior(nn.Module):
     def sample(self, n: int, generator: torch.Generator, label: int | None = None
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """``n`` latents [n, D] and their labels [n] (drawn by frequency unless given)."""
+        z, labels, _ = self.sample_placed(n, generator, label)
+        return z, labels
+
+    @torch.no_grad()
+    def sample_placed(self, n: int, generator: torch.Generator, label: int | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor, tuple | None]:
+        """Latents, labels and, with ``placement``, their placements ``(s [n], t [n, 3])`` (else
+        None). The temperature scales the code's noise only: the placement is drawn from its
+        full conditional spread given the code (the Cholesky factor's lower rows)."""
         c = self.config
         if label is None:
             labels = torch.multinomial(self.weight, n, replacement=True, generator=generator)
         else:
             labels = torch.full((n,), int(label), dtype=torch.long)
-        eps = torch.randn(n, c.latent_dim, generator=generator)
-        z = self.mean[labels] + c.temperature * torch.einsum("nij,nj->ni", self.chol[labels], eps)
-        return z.clamp(0.0, 1.0), labels
+        eps = torch.randn(n, c.dim, generator=generator)
+        eps[:, :c.latent_dim] *= c.temperature
+        x = self.mean[labels] + torch.einsum("nij,nj->ni", self.chol[labels], eps)
+        z = x[:, :c.latent_dim].clamp(0.0, 1.0)
+        if not c.placement:
+            return z, labels, None
+        s = x[:, c.latent_dim].exp().clamp(0.02, 1.0)
+        # keep the part's box inside the shape box, as every training placement is
+        half = (0.5 - 0.5 * s)[:, None]
+        t = torch.maximum(torch.minimum(x[:, c.latent_dim + 1:], half), -half)
+        return z, labels, (s, t)
