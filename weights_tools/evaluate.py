@@ -579,9 +579,12 @@ def get_shape_ae(ds, category: str, retrain: bool, seconds: float, directory: Pa
 # ---- worker processes -------------------------------------------------------------------------
 # A suggestion round is half single-threaded numpy/scipy (voxelizing, marching cubes, snapping,
 # scoring): two processes with one torch thread each keep both cores busy where one process with
-# two threads idles one. Every round's seed is its shape's rank, so the split changes nothing.
+# two threads idles one. Every round's seed is its shape's rank, and every round runs on one torch
+# thread, in a worker or in this process (torch's CPU kernels round differently by thread
+# count, and a last-bit change in a placement moves a mesh), so the split changes nothing.
 
 _WORKER: dict = {}
+ROUND_THREADS = 1
 
 
 def default_workers() -> int:
@@ -613,14 +616,18 @@ class Workers:
         self.n, self.session, self.ds, self.bank = n, session, ds, bank
         self.pool = None
         if n > 1:
-            threads = max(1, (os.cpu_count() or 1) // n)
             self.pool = ProcessPoolExecutor(
                 n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
-                initargs=(args.category, str(args.weights), str(args.data), bank, threads))
+                initargs=(args.category, str(args.weights), str(args.data), bank, ROUND_THREADS))
 
     def _split(self, fn: Callable, local: Callable, psn: str, shapes: np.ndarray) -> list:
         if self.pool is None:
-            return local(self.session, self.ds, shapes, psn)
+            before = torch.get_num_threads()
+            torch.set_num_threads(ROUND_THREADS)
+            try:
+                return local(self.session, self.ds, shapes, psn)
+            finally:
+                torch.set_num_threads(before)
         ranks = list(range(len(shapes)))
         chunks = [c for c in (ranks[w::self.n] for w in range(self.n)) if c]
         futs = [self.pool.submit(fn, psn, c, [int(shapes[r]) for r in c]) for c in chunks]
