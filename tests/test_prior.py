@@ -62,7 +62,7 @@ def test_initial_parts_sit_where_the_placement_prior_puts_them(tmp_path):
     prior = LatentPrior(PriorConfig(latent_dim=d, num_labels=old.config.num_labels,
                                     placement=True))
     g = torch.Generator().manual_seed(0)
-    z = (old.mean[0] + 0.02 * torch.randn(200, d, generator=g)).clamp(0, 1)
+    z = (old.mean[0, :d] + 0.02 * torch.randn(200, d, generator=g)).clamp(0, 1)
     t = torch.tensor([0.0, -0.02, 0.21]) + 0.001 * torch.randn(200, 3, generator=g)
     s = torch.full((200,), 0.45)
     prior.fit(z, torch.zeros(200, dtype=torch.long), s, t)
