@@ -87,10 +87,7 @@ class LatentPrior(nn.Module):
             labels = torch.full((n,), int(label), dtype=torch.long)
         eps = torch.randn(n, c.dim, generator=generator)
         eps[:, :c.latent_dim] *= c.temperature
-        # an explicit product-sum in float64, not a batched matmul: BLAS splits that by thread
-        # count, and a placement off in the last bit moves every figure of a synthesis
-        x = (self.mean[labels].double()
-             + (self.chol[labels].double() * eps.double()[:, None, :]).sum(-1)).float()
+        x = self.mean[labels] + torch.einsum("nij,nj->ni", self.chol[labels], eps)
         z = x[:, :c.latent_dim].clamp(0.0, 1.0)
         if not c.placement:
             return z, labels, None
