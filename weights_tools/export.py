@@ -18,6 +18,15 @@ REQUIRED = ("pcn", "localizer", "localizer_geometry_only", "decoder")
 MAX_BYTES = 15 * 1024 * 1024
 
 
+def _copy_verified(src: Path, dst: Path, name: str) -> None:
+    """Copy model ``name`` (safetensors + JSON) after verifying the file against its sha256 and
+    rebuilding the model (catches a config that does not fit the tensors); save_module already
+    wrote fp16 safetensors, so the bytes are copied as they are."""
+    weights.load_module(src, name)
+    shutil.copy2(src / f"{name}.safetensors", dst / f"{name}.safetensors")
+    shutil.copy2(src / f"{name}.json", dst / f"{name}.json")
+
+
 def export(run: str | Path, out: str | Path, category: str | None = None,
            require: tuple = REQUIRED) -> dict:
     run, out = Path(run), Path(out)
@@ -31,11 +40,7 @@ def export(run: str | Path, out: str | Path, category: str | None = None,
         if p.is_file() and (p.suffix in (".safetensors", ".json")):
             p.unlink()
     for n in names:
-        # Verify the run's file against its sha256 and rebuild the model (catches a config that
-        # does not fit the tensors), then copy: save_module already wrote fp16 safetensors.
-        weights.load_module(src, n)
-        shutil.copy2(src / f"{n}.safetensors", out / f"{n}.safetensors")
-        shutil.copy2(src / f"{n}.json", out / f"{n}.json")
+        _copy_verified(src, out, n)
 
     def _j(name):
         p = run / name
@@ -75,9 +80,7 @@ def unpack(bundle: str | Path, run: str | Path) -> dict:
         raise SystemExit(f"{wdir} is not empty: unpack into a new run folder")
     wdir.mkdir(parents=True, exist_ok=True)
     for name in sorted(info["models"]):
-        weights.load_module(bundle, name)  # verifies its sha256 and config
-        shutil.copy2(bundle / f"{name}.safetensors", wdir / f"{name}.safetensors")
-        shutil.copy2(bundle / f"{name}.json", wdir / f"{name}.json")
+        _copy_verified(bundle, wdir, name)
     (run / "dataset.json").write_text(json.dumps(info.get("dataset", {}), indent=2))
     (run / "timings.json").write_text(json.dumps(info.get("training_seconds", {}), indent=2,
                                                  sort_keys=True))
