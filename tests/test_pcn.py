@@ -394,3 +394,15 @@ def test_unpacked_bundle_warm_starts_the_refiner(tmp_path):
     assert set(moved) == set(m)
     with pytest.raises(SystemExit, match="nothing to warm-start"):
         train_refiner(tmp_path / "empty", data, tcfg=tcfg, progress=False, warm_start=0.5)
+
+
+def test_warm_started_stage_time_adds_to_its_earlier_time(tmp_path):
+    from weights_tools.train import _record_timing
+
+    _record_timing(tmp_path, "refiner", 10.0)
+    _record_timing(tmp_path, "pcn", 5.0)
+    _record_timing(tmp_path, "refiner", 3.0, add=True)
+    assert json.loads((tmp_path / "timings.json").read_text()) == \
+        {"pcn": 5.0, "refiner": 13.0, "total": 18.0}
+    _record_timing(tmp_path, "refiner", 2.0)  # a fresh run of the stage replaces its time
+    assert json.loads((tmp_path / "timings.json").read_text())["refiner"] == 2.0

@@ -34,10 +34,12 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _record_timing(out: Path, stage: str, seconds: float) -> None:
+def _record_timing(out: Path, stage: str, seconds: float, add: bool = False) -> None:
+    """Wall-clock seconds of ``stage`` in ``timings.json`` (``add``: on top of what the stage
+    already took, as a warm-started stage goes on from earlier training)."""
     p = out / "timings.json"
     t = json.loads(p.read_text()) if p.is_file() else {}
-    t[stage] = round(seconds, 2)
+    t[stage] = round(seconds + (t.get(stage, 0.0) if add else 0.0), 2)
     t["total"] = round(sum(v for k, v in t.items() if k != "total"), 2)
     p.write_text(json.dumps(t, indent=2, sort_keys=True))
 
@@ -120,11 +122,8 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             results[stage] = train_prior(out, ds, device)
         else:
             raise ValueError(f"unknown stage {stage}")
-        seconds = time.time() - t0
-        if stage == "refiner" and warm_start is not None:  # training went on from earlier time
-            p = out / "timings.json"
-            seconds += json.loads(p.read_text()).get("refiner", 0.0) if p.is_file() else 0.0
-        _record_timing(out, stage, seconds)
+        _record_timing(out, stage, time.time() - t0,
+                       add=stage == "refiner" and warm_start is not None)
         print(f"[{stage}] done in {time.time() - t0:.1f} s: {results[stage]}")
     return results
 
