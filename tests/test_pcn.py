@@ -406,3 +406,78 @@ def test_warm_started_stage_time_adds_to_its_earlier_time(tmp_path):
         {"pcn": 5.0, "refiner": 13.0, "total": 18.0}
     _record_timing(tmp_path, "refiner", 2.0)  # a fresh run of the stage replaces its time
     assert json.loads((tmp_path / "timings.json").read_text())["refiner"] == 2.0
+
+
+def test_reconstruction_stage_keeps_the_encoder_and_improves_the_decoder(tmp_path):
+    """The reconstruction stage trains the PCN's voxel decoder alone: every latent (hence the
+    PSNs' and the prior's inputs) stays bit-identical, the training loss falls, placement is
+    re-measured on the new reconstruction, and the decoder stage can warm-start after it."""
+    from diverse_parts.engine import weights
+    from diverse_parts.engine.models.config import DecoderTrainConfig, PCNTrainConfig
+    from weights_tools import train_pcn
+
+    data = train_pcn.prepare_data(_ToyDataset())
+    with pytest.raises(SystemExit, match="pcn stage first"):
+        train_pcn.refine_reconstruction(tmp_path, data, epochs=1, progress=False)
+    train_pcn.train_pcn(
+        tmp_path, data, ae_cfg=AutoencoderConfig(channels=(4, 8, 8, 16), latent_dim=16),
+        loc_cfg=LocalizerConfig(channels=(4, 4, 8, 8), hidden=(16,), latent_dim=16),
+        tcfg=PCNTrainConfig(epochs=2, batch_size=12), eval_every=0, progress=False)
+    w = tmp_path / "weights"
+    vol = data.part32[:6].float()
+    before = weights.load_module(w, "pcn")
+    r = train_pcn.refine_reconstruction(tmp_path, data, epochs=4, lr_factor=1.0, progress=False)
+    after = weights.load_module(w, "pcn")
+    with torch.no_grad():
+        assert torch.equal(before.encode(vol), after.encode(vol))
+        assert not torch.equal(before.decode(before.encode(vol)), after.decode(after.encode(vol)))
+    logged = [json.loads(line) for line in (tmp_path / "logs" / "reconstruction.jsonl").open()]
+    assert [e["epoch"] for e in logged] == [0, 1, 2, 3, 4, 4]
+    assert logged[4]["recon"] < logged[1]["recon"]
+    assert r["pcn_iou"] == pytest.approx(logged[4]["test_pcn_iou"], abs=1e-6)
+    assert "placed_iou" in r and "geometry_only_placed_iou" in r
+    # resuming a finished stage trains nothing more
+    assert train_pcn.refine_reconstruction(tmp_path, data, epochs=4, lr_factor=1.0,
+                                           progress=False) == r
+    tcfg = DecoderTrainConfig(epochs=2, batch_size=6, points_per_part=128)
+    with pytest.raises(SystemExit, match="nothing to warm-start"):
+        train_pcn.train_decoder(tmp_path, data, None, tcfg=tcfg, eval_parts=2, progress=False,
+                                warm_start=0.5)
+    train_pcn.train_decoder(tmp_path, data, None, cfg=ImplicitConfig(latent_dim=16,
+                            hidden=(16, 16)), tcfg=tcfg, eval_parts=2, progress=False)
+    first = (w / "decoder.safetensors").read_bytes()
+    (tmp_path / "ckpt" / "decoder.pt").unlink()
+    train_pcn.train_decoder(tmp_path, data, None, tcfg=tcfg, eval_parts=2, progress=False,
+                            warm_start=0.5)
+    rec = json.loads((w / "decoder.json").read_text())
+    assert (w / "decoder.safetensors").read_bytes() != first
+    assert rec["config"]["hidden"] == [16, 16]  # the architecture it started from
+    assert rec["extra"]["train"]["warm_start"]["lr_scale"] == 0.5
+    phases = [json.loads(line).get("phase") for line in
+              (tmp_path / "logs" / "decoder.jsonl").open()][-3:-1]
+    assert phases == [64, 64]  # a warm start trains on the fine points only
+
+
+def test_placed_decoder_occupancy_is_the_decoder_read_through_the_placement():
+    """At identity placement it is the decoder's own 64^3 occupancy; at (s, t) a shape-grid
+    centre x is occupied exactly when the decoder says so at (x - t) / s, and nothing lies
+    outside the part's box."""
+    from weights_tools.train_pcn import placed_decoder_occupancy
+
+    torch.manual_seed(0)
+    dec = ImplicitDecoder(ImplicitConfig(latent_dim=8, hidden=(16, 16), voxel_prior=True,
+                                         prior_stencil=1)).eval()
+    z = torch.rand(2, 8)
+    rec = torch.rand(2, 1, 32, 32, 32)
+    res = 16
+    pts = frames.grid_centres(res)
+    with torch.no_grad():
+        own = dec(pts[None].expand(2, -1, -1), z, rec) >= 0
+        same = placed_decoder_occupancy(dec, z, rec, torch.ones(2), torch.zeros(2, 3), res)
+        assert torch.equal(same.reshape(2, -1), own)
+        s, t = torch.tensor([0.5, 0.25]), torch.tensor([[0.25, 0.0, -0.1], [0.0, 0.2, 0.0]])
+        got = placed_decoder_occupancy(dec, z, rec, s, t, res).reshape(2, -1)
+        q = frames.unplace_points(pts[None].expand(2, -1, -1), s, t)
+        inside = (q.abs() <= 0.5).all(-1)
+        want = (dec(q, z, rec) >= 0) & inside
+    assert torch.equal(got, want) and got.any() and not got[~inside].any()

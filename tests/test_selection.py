@@ -1,8 +1,9 @@
 """Diverse selection: filters fire on what they should, duplicates are removed."""
 import numpy as np
+import pytest
 
-from diverse_parts.engine.selection import (CandidateScores, FilterConfig, placement_scores,
-                                            select_diverse)
+from diverse_parts.engine.selection import (CandidateScores, FilterConfig, overlap_limits,
+                                            placement_scores, select_diverse)
 
 
 def scores(m, overlap=None, contact=None, volume=None):
@@ -67,3 +68,50 @@ def test_fallback_prefers_the_wanted_label_over_placement():
     chosen, stats = select_diverse(z, 2, sc, FilterConfig(), allowed=allowed)
     assert stats.kept == 0 and stats.fallback == 2
     assert set(chosen) <= {0, 1, 2}
+
+
+def test_a_label_whose_real_parts_overlap_gets_its_own_limit():
+    """Wings pass through a fuselage: a bundle's learned limit for them lets a wing overlapping
+    by 0.3 through, while the same overlap still drops a part of a label without one, and a
+    learned limit below the fixed one never makes the filter stricter."""
+    cfg = FilterConfig()
+    limits = overlap_limits(["wings", "tail", "body"], {"wings": 0.42, "body": 0.05}, cfg)
+    assert np.allclose(limits, [0.42, cfg.max_overlap, cfg.max_overlap])
+    z = np.random.default_rng(3).random((3, 16))
+    sc = scores(3, overlap=[0.3, 0.3, 0.1])
+    sc.limit = limits
+    chosen, stats = select_diverse(z, 3, sc, cfg)
+    assert stats.overlap == 1 and stats.kept == 2 and chosen[-1] == 1  # the tail: fallback
+    sc.limit = None  # without learned limits both 0.3 overlaps fail
+    _, stats = select_diverse(z, 3, sc, cfg)
+    assert stats.overlap == 2
+
+
+class _TwoBoxes:
+    """Dataset double: one training shape, a body box and a wing box half inside it."""
+    labels = ("body", "wings")
+    train_shapes = np.array([0])
+
+    def __init__(self):
+        g = np.zeros((2, 64, 64, 64), bool)
+        g[0, 24:40, 16:48, 24:40] = True   # body
+        g[1, 8:40, 28:36, 28:32] = True    # wing: x 8..40, half of it (24..40) in the body
+        self.grids = g
+
+    def parts_of_shape(self, i):
+        return range(0, 2)
+
+    def placed_grids(self, idx):
+        return self.grids[np.asarray(idx)]
+
+    def label_name(self, p):
+        return self.labels[p]
+
+
+def test_part_overlap_is_what_the_filter_measures_on_real_parts():
+    from weights_tools.train import part_overlap
+
+    got = part_overlap(_TwoBoxes())
+    body, wing = _TwoBoxes().grids
+    assert got["wings"] == pytest.approx(0.5, abs=1e-4)
+    assert got["body"] == pytest.approx((body & wing).sum() / body.sum(), abs=1e-4)

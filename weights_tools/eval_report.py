@@ -32,6 +32,16 @@ def _f(v, fmt: str = ".2f") -> str:
     return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
 
 
+def _mesh(d: dict, key: str):
+    """``d[key]`` where it is the implicit decoder's (mesh) figure, i.e. the voxel one is
+    recorded beside it as ``<key>_voxel``; else None (older results measured voxels only)."""
+    return d.get(key) if f"{key}_voxel" in d else None
+
+
+def _voxel(d: dict, key: str):
+    return d.get(f"{key}_voxel", d.get(key))
+
+
 def _pct(v) -> str:
     return _f(v, ".0%")
 
@@ -182,10 +192,12 @@ def render_section(category: str, r: dict) -> str:
         refined = "unrefined_placed_iou" in mm
         L += ["", "### Model metrics on the test split (issue 4)", "",
               f"{mm['n_test_parts']} test parts, each placed given the rest of its shape; the heads "
-              "see the PCN reconstruction; placed IoU = that reconstruction resampled by the "
-              "predicted (s, t) vs the ground-truth placed part. Ceilings: the ground-truth part "
-              "at its ground-truth placement, and the reconstruction at the ground-truth "
-              "placement.", "",
+              "see the PCN reconstruction. Placed IoU (mesh) = the implicit decoder's part, what a "
+              "suggestion's mesh is, read at the 64^3 shape-grid voxel centres at the predicted "
+              "(s, t), vs the ground-truth placed part; placed IoU (voxel) = the PCN's 32^3 "
+              "reconstruction resampled there instead (what training logs, and what manifests "
+              "before session 10 called placed IoU). Ceilings: the ground-truth part at its "
+              "ground-truth placement, and the reconstruction at the ground-truth placement.", "",
               "| metric | assembly-aware | geometry-only | bundle manifest |",
               "|---|---|---|---|",
               f"| PCN IoU (32^3) | {mm['pcn_iou']:.3f} | | {_f(man.get('pcn_iou'), '.3f')} |",
@@ -195,21 +207,28 @@ def render_section(category: str, r: dict) -> str:
               f"| median scale error | {mm['placement_scale_error']:.1%} | "
               f"{mm['geometry_only_placement_scale_error']:.1%} | "
               f"{_f(man.get('placement_scale_error'), '.3f')} |",
-              f"| placed IoU at 64^3 | {mm['placed_iou']:.3f} | "
-              f"{mm['geometry_only_placed_iou']:.3f} | {_f(man.get('placed_iou'), '.3f')} |",
+              f"| placed IoU at 64^3, mesh | {_f(_mesh(mm, 'placed_iou'), '.3f')} | "
+              f"{_f(_mesh(mm, 'geometry_only_placed_iou'), '.3f')} | "
+              f"{_f(_mesh(man, 'placed_iou'), '.3f')} |",
+              f"| placed IoU at 64^3, voxel | {_voxel(mm, 'placed_iou'):.3f} | "
+              f"{_voxel(mm, 'geometry_only_placed_iou'):.3f} | "
+              f"{_f(_voxel(man, 'placed_iou'), '.3f')} |",
               f"| placed IoU at 32^3 | {mm['placed_iou_32']:.3f} | "
               f"{mm['geometry_only_placed_iou_32']:.3f} | {_f(man.get('placed_iou_32'), '.3f')} |",
               f"| implicit decoder IoU (64^3, {mm['decoder_iou_parts']} test parts) | "
               f"{mm['decoder_iou']:.3f} | | {_f(man.get('decoder_iou'), '.3f')} |",
               f"| ceiling: GT part, GT placement (64^3) | {mm['placed_iou_ceiling']:.3f} | | |",
-              f"| ceiling: reconstruction, GT placement (64^3) | "
-              f"{mm['placed_iou_gt_placement']:.3f} | | |"]
+              f"| ceiling: reconstruction, GT placement (64^3, voxel) | "
+              f"{_voxel(mm, 'placed_iou_gt_placement'):.3f} | | |",
+              f"| ceiling: decoder's part, GT placement (64^3, mesh) | "
+              f"{_f(_mesh(mm, 'placed_iou_gt_placement'), '.3f')} | | |"]
         if refined:
             L += ["", "The assembly-aware figures are after the placement refiner's corrections "
                   "(as suggestions are placed); the head alone, before them: translation error "
                   f"{mm['unrefined_placement_translation_error']:.4f}, median scale error "
                   f"{mm['unrefined_placement_scale_error']:.1%}, placed IoU "
-                  f"{mm['unrefined_placed_iou']:.3f} at 64^3 and "
+                  f"{mm['unrefined_placed_iou']:.3f} at 64^3 "
+                  f"({'mesh' if 'unrefined_placed_iou_voxel' in mm else 'voxel'}) and "
                   f"{mm['unrefined_placed_iou_32']:.3f} at 32^3."]
     if any(k in r for k in ("diversity", "synthesis", "placement")):
         L += ["", "### Targets", ""] + check_targets(r)

@@ -480,7 +480,9 @@ def placement_check(session, ds, shapes: np.ndarray) -> dict:
 def model_metrics(session, ds) -> dict:
     """Issue 4's test-split figures re-measured on a bundle (what training records in the
     manifest): PCN IoU and both heads' placement at 64^3 and 32^3, with the ceilings, and the
-    implicit decoder's 64^3 IoU on every test part (training measures it on a sample of 32)."""
+    implicit decoder's 64^3 IoU on every test part (training measures it on a sample of 32).
+    Placed IoU is of the implicit decoder's part, as a suggestion's mesh is placed (training,
+    before there is a decoder, measures the PCN reconstruction: ``*placed_iou_voxel`` here)."""
     from .train_pcn import (_part_latents, _voxel_priors, evaluate_decoder, evaluate_placement,
                             prepare_data)
 
@@ -490,7 +492,7 @@ def model_metrics(session, ds) -> dict:
         raise engine_weights.WeightsError(f"{session.bundle}: no assembly-aware localiser")
     ae, dec = session.models.autoencoder, session.models.decoder
     out = evaluate_placement(ae, aware, session.models.localizer_geometry, data, data.test, "cpu",
-                             refiner=session.models.refiner)
+                             refiner=session.models.refiner, decoder=dec)
     z = _part_latents(ae, data, "cpu")
     priors = _voxel_priors(ae, z, "cpu") if dec.cfg.voxel_prior else None
     out["decoder_iou"] = evaluate_decoder(dec, z, data, data.test, "cpu", priors=priors)
@@ -501,14 +503,15 @@ def model_metrics(session, ds) -> dict:
 
 
 MODEL_KEYS = ("pcn_iou", "decoder_iou", "decoder_iou_parts", "placement_translation_error",
-              "placement_scale_error", "placed_iou", "placed_iou_32", "placed_iou_ceiling",
-              "placed_iou_gt_placement", "geometry_only_placement_translation_error",
-              "geometry_only_placement_scale_error", "geometry_only_placed_iou",
+              "placement_scale_error", "placed_iou", "placed_iou_voxel", "placed_iou_32",
+              "placed_iou_ceiling", "placed_iou_gt_placement", "placed_iou_gt_placement_voxel",
+              "geometry_only_placement_translation_error", "geometry_only_placement_scale_error",
+              "geometry_only_placed_iou", "geometry_only_placed_iou_voxel",
               "geometry_only_placed_iou_32")
 # with a placement refiner: the assembly-aware head's own figures, before its corrections
 UNREFINED_KEYS = tuple(f"unrefined_{k}" for k in ("placement_translation_error",
                                                   "placement_scale_error", "placed_iou",
-                                                  "placed_iou_32"))
+                                                  "placed_iou_voxel", "placed_iou_32"))
 
 
 def update_manifest(session, mm: dict | None, command: str, ds) -> None:
@@ -517,7 +520,7 @@ def update_manifest(session, mm: dict | None, command: str, ds) -> None:
     "dataset" (what automated synthesis plans label sets from). Weights untouched; the file
     table is rebuilt and verified by load_bundle. Only from the dataset the bundle was trained
     on: its test split is what the manifest's figures mean."""
-    from .train import label_frequency
+    from .train import label_frequency, part_overlap
 
     want, dataset_hash = session.manifest.get("dataset_hash"), ds.meta.get("hash")
     if not want or dataset_hash != want:
@@ -527,7 +530,8 @@ def update_manifest(session, mm: dict | None, command: str, ds) -> None:
     man = dict(session.manifest)
     man.pop("models", None)
     man.pop("files", None)
-    man["dataset"] = {**man.get("dataset", {}), "label_frequency": label_frequency(ds)}
+    man["dataset"] = {**man.get("dataset", {}), "label_frequency": label_frequency(ds),
+                      "part_overlap": part_overlap(ds)}
     if mm is not None:
         keys = MODEL_KEYS + tuple(k for k in UNREFINED_KEYS if k in mm)
         metrics = {k: v for k, v in man.get("metrics", {}).items() if k not in UNREFINED_KEYS}

@@ -25,7 +25,9 @@ import torch
 STAGES = ("pcn", "refiner", "decoder", "psn", "prior")
 # Optional: more localiser-only epochs at a lower rate on a trained pcn stage (train_pcn's
 # refine_placement); it leaves the autoencoder alone, so later stages need not re-run.
-EXTRA_STAGES = ("placement",)
+# "reconstruction" (refine_reconstruction): more epochs for the PCN's voxel decoder alone; the
+# encoder, hence every latent, stays, so only the decoder stage may want a --warm-start after.
+EXTRA_STAGES = ("placement", "reconstruction")
 
 
 def seed_everything(seed: int) -> None:
@@ -54,6 +56,7 @@ def dataset_summary(ds, path: str) -> dict:
     out["n_test_shapes"] = len(split.get("test", []))
     if split.get("train") and hasattr(ds, "parts_of_shape"):
         out["label_frequency"] = label_frequency(ds)
+        out["part_overlap"] = part_overlap(ds)
     out["path"] = str(path)
     return out
 
@@ -69,6 +72,37 @@ def label_frequency(ds) -> dict[str, float]:
     return {lb: round(float(h / max(len(shapes), 1)), 4) for lb, h in zip(labels, have)}
 
 
+# The selection filter drops a candidate that sinks into the assembly by more than its limit.
+# One fixed limit (FilterConfig.max_overlap, 0.15) rejects what real parts do: on the airplane
+# training split, 56 % of wings and 41 % of tails overlap the body by more than 0.15 (their
+# roots pass through it), so automated synthesis kept only narrow wings. Each label's limit is
+# therefore this quantile of its real parts' overlap with the rest of their shape.
+OVERLAP_QUANTILE = 0.95
+
+
+def part_overlap(ds, quantile: float = OVERLAP_QUANTILE) -> dict[str, float]:
+    """Per label, the ``quantile`` of training parts' overlap with the other parts of their
+    shape, scored exactly as the selection filter scores a candidate (its 32^3 pooled volume
+    against the pooled union of the assembly). Training split only."""
+    from diverse_parts.engine.models.pcn import prepare_volume
+    from diverse_parts.engine.selection import FilterConfig, placement_scores
+
+    cfg = FilterConfig()
+    by_label: dict[str, list[float]] = {}
+    for sh in ds.train_shapes:
+        parts = list(ds.parts_of_shape(int(sh)))
+        if len(parts) < 2:
+            continue
+        grids = ds.placed_grids(np.asarray(parts))
+        placed = prepare_volume(grids, 32)[:, 0].numpy()
+        for j, p in enumerate(parts):
+            others = np.delete(grids, j, axis=0).any(0)
+            asm = prepare_volume(others[None], 32)[0, 0].numpy() >= 0.5
+            sc = placement_scores(placed[j:j + 1], asm, cfg)
+            by_label.setdefault(ds.label_name(p), []).append(float(sc.overlap[0]))
+    return {lb: round(float(np.quantile(v, quantile)), 4) for lb, v in sorted(by_label.items())}
+
+
 def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,
                epochs_scale: float, data_path: str = "", warm_start: float | None = None
                ) -> dict:
@@ -82,7 +116,7 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
     for stage in stages:
         seed_everything(seed)
         t0 = time.time()
-        if stage in ("pcn", "decoder", "placement", "refiner") and data is None:
+        if stage in ("pcn", "decoder", "placement", "refiner", "reconstruction") and data is None:
             t1 = time.time()
             data = train_pcn.prepare_data(ds)
             print(f"[data] {data.part32.shape[0]} parts ({len(data.train)} train, "
@@ -92,6 +126,9 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
         elif stage == "placement":
             results[stage] = train_pcn.refine_placement(
                 out, data, device, seed, epochs=max(1, round(10 * epochs_scale)))
+        elif stage == "reconstruction":
+            results[stage] = train_pcn.refine_reconstruction(
+                out, data, device, seed, epochs=max(1, round(20 * epochs_scale)))
         elif stage == "refiner":
             from weights_tools.train_refiner import train_refiner
 
@@ -104,7 +141,7 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             except (AttributeError, KeyError):
                 samples = None
             results[stage] = train_pcn.train_decoder(out, data, samples, device, seed,
-                                                     epochs_scale)
+                                                     epochs_scale, warm_start=warm_start)
         elif stage == "psn":
             try:  # written separately; imported only when the stage runs
                 from weights_tools.train_psn import train_psn
@@ -123,7 +160,7 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
         else:
             raise ValueError(f"unknown stage {stage}")
         _record_timing(out, stage, time.time() - t0,
-                       add=stage == "refiner" and warm_start is not None)
+                       add=stage in ("refiner", "decoder") and warm_start is not None)
         print(f"[{stage}] done in {time.time() - t0:.1f} s: {results[stage]}")
     return results
 
@@ -140,8 +177,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--warm-start", type=float, default=None, metavar="LR_SCALE",
-                    help="refiner stage: go on training the run's trained refiner for another "
-                         "cosine schedule, from LR_SCALE times the base learning rate")
+                    help="refiner or decoder stage: go on training the run's trained model for "
+                         "another cosine schedule, from LR_SCALE times the base learning rate")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     if a.device == "cuda" and not torch.cuda.is_available():

@@ -34,7 +34,7 @@ from diverse_parts.engine.models.config import (AutoencoderConfig, DecoderTrainC
                                                 ImplicitConfig, LocalizerConfig, PCNTrainConfig)
 from diverse_parts.engine.models.implicit import ImplicitDecoder
 from diverse_parts.engine.models.pcn import (Localizer, PartAutoencoder, binarize, iou,
-                                             pcn_losses, prepare_volume)
+                                             pcn_losses, prepare_volume, recon_loss)
 
 try:
     from tqdm import tqdm
@@ -265,8 +265,30 @@ def _batches(idx: np.ndarray, bs: int, seed: int, epoch: int) -> list[np.ndarray
 
 # ----------------------------------------------------------------------------- PCN stage
 @torch.no_grad()
+def placed_decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, s: torch.Tensor,
+                             t: torch.Tensor, res: int, chunk: int = 65536) -> torch.Tensor:
+    """Bool ``[B, 1, res, res, res]``: the implicit decoder's part (latents ``z``, voxel prior
+    ``rec``) placed by (s, t), read at the shape grid's voxel centres: the part a suggestion's
+    mesh is, at the placement it is shown at. Only centres inside the part's box are decoded."""
+    pts = frames.grid_centres(res, device=z.device)
+    out = torch.zeros(len(z), res ** 3, dtype=torch.bool, device=z.device)
+    terms = dec.latent_terms(z)
+    prior = dec.prior_volume(rec) if dec.cfg.voxel_prior else None
+    q = frames.unplace_points(pts[None].expand(len(z), -1, -1), s, t)
+    inside = (q.abs() <= 0.5).all(-1)
+    for b in range(len(z)):
+        m = inside[b].nonzero()[:, 0]
+        tb = [zt[b:b + 1] for zt in terms]
+        pb = None if prior is None else prior[b:b + 1]
+        for c in range(0, len(m), chunk):
+            mc = m[c:c + chunk]
+            out[b, mc] = dec.forward_terms(q[b:b + 1, mc], tb, prior=pb)[0] >= 0
+    return out.reshape(len(z), 1, res, res, res)
+
+
+@torch.no_grad()
 def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, device,
-                       bs: int = 32, refiner=None) -> dict:
+                       bs: int = 32, refiner=None, decoder=None) -> dict:
     """Placement metrics on test parts (fractions), each part placed given the rest of its shape.
 
     As at suggestion time the heads see the PCN's reconstruction, and the placed-part IoU is
@@ -278,15 +300,23 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
     much of the gap is placement. ``geometry_only_*``: the paper's head, from the part alone.
     With a ``refiner`` the assembly-aware figures are after its corrections (against the 64^3
     assembly of the other parts), and ``unrefined_*`` keep the head's own.
+
+    With the implicit ``decoder`` (the evaluation's models section, once it is trained) the
+    part is what a suggestion shows instead: the decoder's surface at the placement
+    (``placed_decoder_occupancy``), so ``placed_iou`` and ``placed_iou_gt_placement`` are
+    that, and the reconstruction's figures move to ``placed_iou_voxel`` and
+    ``placed_iou_gt_placement_voxel`` (for every head's prefix).
     """
     ae.eval()
     loc_aware.eval()
     loc_geo.eval()
-    acc = {k: ([], [], [], []) for k in ("", "geometry_only_")
+    acc = {k: ([], [], [], [], []) for k in ("", "geometry_only_")
            + (("unrefined_",) if refiner is not None else ())}
     if refiner is not None:
         refiner.eval()
-    pcn, ceiling, gt_place = [], [], []
+    if decoder is not None:
+        decoder.eval()
+    pcn, ceiling, gt_place, gt_place_dec = [], [], [], []
     r64 = data.res64
     for a in range(0, len(idx), bs):
         i = idx[a:a + bs]
@@ -294,7 +324,8 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
         gt32 = binarize(data.placed32[i].float().to(device))
         gt64 = torch.from_numpy(_unpack(data.placed64[i], r64)[:, None]).to(device)
         s, t = data.scale[i].to(device), data.translation[i].to(device)
-        rec = torch.sigmoid(ae(vol)[0])
+        logits, z = ae(vol)
+        rec = torch.sigmoid(logits)
         pcn.append(iou(binarize(rec), binarize(vol)).cpu())
         others = data.others32[i].float().to(device)
         y = ae.encode(others)
@@ -309,17 +340,29 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
                                    gt64).cpu())
             acc[key][3].append(iou(binarize(frames.place_volume(rec, s_hat, t_hat, RES)),
                                    gt32).cpu())
+            if decoder is not None:
+                acc[key][4].append(iou(placed_decoder_occupancy(decoder, z, rec, s_hat, t_hat,
+                                                                r64), gt64).cpu())
         part64 = torch.from_numpy(_unpack(data.part64[i], r64)[:, None]).float().to(device)
         ceiling.append(iou(binarize(frames.place_volume(part64, s, t, r64)), gt64).cpu())
         gt_place.append(iou(binarize(frames.place_volume(rec, s, t, r64)), gt64).cpu())
+        if decoder is not None:
+            gt_place_dec.append(iou(placed_decoder_occupancy(decoder, z, rec, s, t, r64),
+                                    gt64).cpu())
     out = {"pcn_iou": float(torch.cat(pcn).mean()), "n_test_parts": int(len(idx)),
            "placed_iou_ceiling": float(torch.cat(ceiling).mean()),
            "placed_iou_gt_placement": float(torch.cat(gt_place).mean())}
-    for key, (te, se, pi, pi32) in acc.items():
+    voxel = "_voxel" if decoder is not None else ""
+    if decoder is not None:
+        out["placed_iou_gt_placement_voxel"] = out["placed_iou_gt_placement"]
+        out["placed_iou_gt_placement"] = float(torch.cat(gt_place_dec).mean())
+    for key, (te, se, pi, pi32, pid) in acc.items():
         out[f"{key}placement_translation_error"] = float(torch.cat(te).mean())
         out[f"{key}placement_scale_error"] = float(torch.cat(se).median())
-        out[f"{key}placed_iou"] = float(torch.cat(pi).mean())
+        out[f"{key}placed_iou{voxel}"] = float(torch.cat(pi).mean())
         out[f"{key}placed_iou_32"] = float(torch.cat(pi32).mean())
+        if decoder is not None:
+            out[f"{key}placed_iou"] = float(torch.cat(pid).mean())
     return out
 
 
@@ -514,6 +557,94 @@ def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", s
     return metrics
 
 
+# ----------------------------------------------------------------------------- reconstruction stage
+def refine_reconstruction(run_dir: str | Path, data: PartData, device: str = "cpu",
+                          seed: int = 0, epochs: int = 20, lr_factor: float = 0.3,
+                          progress: bool = True) -> dict:
+    """More epochs for the PCN's voxel decoder alone, encoder frozen, from the run's trained
+    ``weights/pcn`` (a trained or an unpacked run), at ``lr_factor`` of the PCN learning rate,
+    cosine to zero; batch norm keeps its running statistics (eval mode), so what trains is what
+    is evaluated.
+
+    Why: the joint phase ends while the decoder still improves, and the encoder must stay as
+    it is: every latent the PSNs, the prior and the classifier learned would change with it.
+    With the encoder frozen they stay valid. The localisers, the refiner and the implicit
+    decoder's voxel prior see the new reconstruction, so this returns their re-measured
+    placement figures (``evaluate_placement``) and the decoder stage may follow
+    (``--warm-start``)."""
+    run_dir = Path(run_dir)
+    wdir = run_dir / "weights"
+    if not (wdir / "pcn.safetensors").is_file():
+        raise SystemExit(f"{wdir}/pcn.safetensors: run the pcn stage first")
+    rec = json.loads((wdir / "pcn.json").read_text())
+    ae = weights.load_module(wdir, "pcn", PartAutoencoder, AutoencoderConfig, device=device)
+    tcfg = PCNTrainConfig.from_dict((rec.get("extra") or {}).get("train", {}).get("train", {}))
+    trained = [p for m in (ae.dec_fc, ae.decoder) for p in m.parameters()]
+    for p in ae.encoder.parameters():
+        p.requires_grad_(False)
+    for p in ae.enc_fc.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.Adam(trained, tcfg.lr_ae * lr_factor)
+    stage_cfg = {"from_sha256": rec["sha256"], "epochs": epochs, "lr_factor": lr_factor,
+                 "seed": seed, "recon_loss": tcfg.recon_loss, "iou_weight": tcfg.iou_weight}
+    ckpt_path = run_dir / "ckpt" / "reconstruction.pt"
+    done = (rec.get("extra") or {}).get("reconstruction")
+    if done and _load_ckpt(ckpt_path, {**stage_cfg, "from_sha256": done["from_sha256"]}):
+        stage_cfg["from_sha256"] = done["from_sha256"]  # re-run of this stage: resume it
+    elif done:
+        stage_cfg["history"] = done  # another schedule on top of an earlier one
+    start = _resume(_load_ckpt(ckpt_path, stage_cfg), {"ae": ae}, {"ae": opt},
+                    "reconstruction", epochs)
+    ae.eval()  # batch norm on its running statistics throughout
+    with torch.no_grad():  # the frozen encoder's latents, once
+        z_all = torch.cat([ae.encode(data.part32[a:a + 128].float().to(device))
+                           for a in range(0, data.part32.shape[0], 128)])
+    log = JsonlLog(run_dir / "logs" / "reconstruction.jsonl")
+    if start == 0:
+        log.write(epoch=0, test_pcn_iou=_recon_iou(ae, z_all, data, data.test))
+    for epoch in range(start, epochs):
+        t0 = time.time()
+        opt.param_groups[0]["lr"] = tcfg.lr_ae * lr_factor * 0.5 * (
+            1 + math.cos(math.pi * epoch / epochs))
+        tot = 0.0
+        batches = _batches(data.train, tcfg.batch_size, seed, 2000 + epoch)
+        for i in tqdm(batches, desc=f"reconstruction {epoch + 1}/{epochs}", leave=False,
+                      disable=not progress):
+            vol = data.part32[i].float().to(device)
+            logits = ae.decode(z_all[i])
+            loss = recon_loss(logits, vol, tcfg.recon_loss, tcfg.iou_weight).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += loss.item() * len(i)
+        entry = {"epoch": epoch + 1, "seconds": time.time() - t0,
+                 "recon": tot / max(1, len(data.train)),
+                 "test_pcn_iou": _recon_iou(ae, z_all, data, data.test)}
+        log.write(**entry)
+        if progress:
+            print(json.dumps(entry), flush=True)
+        _save_ckpt(ckpt_path, {"epoch": epoch + 1, "config": json.dumps(stage_cfg, sort_keys=True),
+                               "ae": ae.state_dict(), "opt_ae": opt.state_dict()})
+    extra = {**(rec.get("extra") or {}), "reconstruction": stage_cfg}
+    weights.save_module(wdir, "pcn", ae.cpu(), ae.cfg, extra)
+    ae.to(device)
+    heads = [weights.load_module(wdir, n, device=device)
+             for n in ("localizer", "localizer_geometry_only")]
+    refiner = (weights.load_module(wdir, "refiner", device=device)
+               if (wdir / "refiner.safetensors").is_file() else None)
+    metrics = evaluate_placement(ae, *heads, data, data.test, device, refiner=refiner)
+    log.write(epoch=epochs, test=metrics)
+    _update_metrics(run_dir, "pcn", metrics)
+    return metrics
+
+
+@torch.no_grad()
+def _recon_iou(ae, z: torch.Tensor, data: PartData, idx: np.ndarray, bs: int = 64) -> float:
+    return float(torch.cat([iou(binarize(torch.sigmoid(ae.decode(z[idx[a:a + bs]]))),
+                                binarize(data.part32[idx[a:a + bs]].float().to(z.device)))
+                            for a in range(0, len(idx), bs)]).mean())
+
+
 # ----------------------------------------------------------------------------- decoder stage
 def _part_latents(ae, data: PartData, device, bs: int = 128) -> torch.Tensor:
     ae.eval()
@@ -560,27 +691,47 @@ def evaluate_decoder(dec, z: torch.Tensor, data: PartData, idx: np.ndarray, devi
 def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = None,
                   device: str = "cpu", seed: int = 0, epochs_scale: float = 1.0,
                   cfg: ImplicitConfig | None = None, tcfg: DecoderTrainConfig | None = None,
-                  eval_parts: int = 32, progress: bool = True) -> dict:
+                  eval_parts: int = 32, progress: bool = True,
+                  warm_start: float | None = None) -> dict:
     """Train the implicit decoder on frozen PCN latents, coarse to fine; save; return metrics.
 
     ``samples``: the dataset's (sample_points float [P, K, 3], sample_occ [P, K]) or None.
     ``eval_parts``: test parts (seeded choice) for the dense 64^3 IoU; 0 = all test parts.
+    ``warm_start``: go on training the run's own decoder for another cosine schedule, all of
+    it on the fine (64^3) points, from this fraction of the base learning rate (after the
+    reconstruction stage has changed the voxel prior it reads, or simply for more epochs).
     """
     run_dir = Path(run_dir)
     ae = weights.load_module(run_dir / "weights", "pcn", PartAutoencoder, AutoencoderConfig,
                              device=device)
     z_all = _part_latents(ae, data, device)
     tcfg = tcfg or DecoderTrainConfig()
+    warm = None
+    if warm_start is not None:
+        wdir = run_dir / "weights"
+        if not (wdir / "decoder.safetensors").is_file():
+            raise SystemExit(f"{wdir}/decoder.safetensors: nothing to warm-start from")
+        rec = json.loads((wdir / "decoder.json").read_text())
+        start_model = weights.load_module(wdir, "decoder", ImplicitDecoder, ImplicitConfig)
+        cfg = start_model.cfg  # the architecture it was trained with
+        warm = {"sha256": rec["sha256"], "lr_scale": warm_start,
+                "history": (rec.get("extra") or {}).get("train", {})}
     cfg = cfg or ImplicitConfig(latent_dim=ae.cfg.latent_dim, voxel_prior=True, prior_stencil=1)
     priors = _voxel_priors(ae, z_all, device) if cfg.voxel_prior else None
     epochs = max(1, int(round(tcfg.epochs * epochs_scale)))
-    e16 = int(epochs * tcfg.frac_16)
-    e32 = e16 + int(epochs * tcfg.frac_32)
+    e16 = 0 if warm else int(epochs * tcfg.frac_16)
+    e32 = 0 if warm else e16 + int(epochs * tcfg.frac_32)
+    lr = tcfg.lr * (warm_start if warm else 1.0)
     torch.manual_seed(seed)
-    dec = ImplicitDecoder(cfg).to(device)
-    opt = torch.optim.Adam(dec.parameters(), tcfg.lr)
+    dec = ImplicitDecoder(cfg)
+    if warm:
+        dec.load_state_dict(start_model.state_dict())
+    dec = dec.to(device)
+    opt = torch.optim.Adam(dec.parameters(), lr)
     full_cfg = {"dec": cfg.to_dict(), "train": tcfg.to_dict(), "epochs": epochs, "seed": seed,
                 "n_train": int(len(data.train))}
+    if warm:
+        full_cfg["warm_start"] = warm
     ckpt_path = run_dir / "ckpt" / "decoder.pt"
     log = JsonlLog(run_dir / "logs" / "decoder.jsonl")
     start = 0
@@ -605,7 +756,7 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
         t0 = time.time()
         phase = 16 if epoch < e16 else 32 if epoch < e32 else 64
         f = 0.5 * (1 + math.cos(math.pi * epoch / epochs)) * 0.95 + 0.05
-        opt.param_groups[0]["lr"] = tcfg.lr * f
+        opt.param_groups[0]["lr"] = lr * f
         rng = np.random.default_rng([seed, epoch])
         dec.train()
         tot, cnt = 0.0, 0

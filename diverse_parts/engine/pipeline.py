@@ -29,7 +29,8 @@ from .contact import ContactField, snap
 from .extract import extract_part_mesh
 from .meshing import MeshingError
 from .models.pcn import prepare_volume
-from .selection import FilterConfig, FilterStats, placement_scores, select_diverse
+from .selection import (FilterConfig, FilterStats, overlap_limits, placement_scores,
+                        select_diverse)
 from .voxelize import NoVolumeError, VoxelizeError, gather_triangles, voxelize_triangles
 
 GRID = 64          # shape/part grids handed to the encoder (pooled to the conv resolution)
@@ -51,6 +52,9 @@ class Models:
     labels: tuple[str, ...]
     assembly_aware: bool
     refiner: torch.nn.Module | None = None  # corrects the assembly-aware head's placements
+    # per label: how far its real parts overlap the rest of their shape (manifest "dataset"
+    # "part_overlap"); raises the selection filter's overlap limit for that label
+    overlap_limit: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -213,17 +217,19 @@ class RefinedPlacements:
 
     def __init__(self, models: Models, vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor,
                  grid: np.ndarray, asm32: np.ndarray, filters: FilterConfig, ranking: list[int],
-                 batch: int):
+                 batch: int, limits: np.ndarray | None = None):
         self.refiner = models.refiner if models.assembly_aware else None
         self.vox, self.s, self.t = vox, s, t
         self.fine = torch.from_numpy(grid)[None, None].float() if self.refiner else None
-        self.asm32, self.filters = asm32, filters
+        self.asm32, self.filters, self.limits = asm32, filters, limits
         self.ranking, self.batch = ranking, max(1, batch)
         self.done: dict[int, tuple[float, np.ndarray]] = {}
         self.kept = self.rejected = 0
 
-    def _rules(self, vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> np.ndarray:
-        """[k, 3] bool: touches, overlap within the filter's limit, inside the box (+1 voxel)."""
+    def _rules(self, cand: list[int], vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor
+               ) -> np.ndarray:
+        """[k, 3] bool for candidates ``cand``: touches, overlap within its limit, inside the
+        box (+1 voxel)."""
         sc = placement_scores(frames.place_volume(vox, s, t)[:, 0].numpy(), self.asm32,
                               self.filters)
         occ = vox[:, 0].numpy() >= self.filters.occupancy
@@ -236,7 +242,8 @@ class RefinedPlacements:
             lo = (idx.min(0) / res - 0.5) * float(s[k]) + t[k].numpy()
             hi = ((idx.max(0) + 1) / res - 0.5) * float(s[k]) + t[k].numpy()
             inside[k] = bool((lo >= -0.5 - 1 / GRID).all() and (hi <= 0.5 + 1 / GRID).all())
-        return np.stack([sc.contact, sc.overlap <= self.filters.max_overlap, inside], 1)
+        sc.limit = None if self.limits is None else self.limits[cand]
+        return np.stack([sc.contact, ~sc.overlaps(self.filters), inside], 1)
 
     @torch.no_grad()
     def __call__(self, i: int) -> tuple[float, np.ndarray]:
@@ -248,7 +255,7 @@ class RefinedPlacements:
             idx = [i] + [j for j in todo[k + 1:k + self.batch]]
             vox, s0, t0 = self.vox[idx], self.s[idx], self.t[idx]
             s1, t1 = self.refiner.refine(vox, self.fine, s0, t0)
-            before, after = self._rules(vox, s0, t0), self._rules(vox, s1, t1)
+            before, after = self._rules(idx, vox, s0, t0), self._rules(idx, vox, s1, t1)
             keep = ~(before & ~after).any(1)
             for j, ok, a, b, c, d in zip(idx, keep, s1, t1, s0, t0):
                 self.done[j] = (float(a), b.double().numpy()) if ok else \
@@ -416,6 +423,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         allowed = ~near if allowed is None else (allowed & ~near)
     asm32 = asm_vol[0, 0].numpy() >= 0.5
     scores = placement_scores(placed[:, 0].numpy(), asm32, filters)
+    scores.limit = overlap_limits([models.labels[int(lb)] for lb in labels],
+                                  models.overlap_limit, filters)
     # Rank every candidate (filter-passing ones first, most diverse first); mesh down the
     # ranking until n meshes exist: the implicit decoder can find a part empty that the
     # voxel decoder did not.
@@ -425,7 +434,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     stats.kept = stats.fallback = 0
     lap("place", 0.3)
     contact = ContactField.of(cond.grid) if filters.snap_voxels > 0 else None
-    placement = RefinedPlacements(models, vox, s, t, cond.grid, asm32, filters, ranking, batch=n)
+    placement = RefinedPlacements(models, vox, s, t, cond.grid, asm32, filters, ranking, batch=n,
+                                  limits=scores.limit)
     suggestions: list[Suggestion] = []
     # Meshes of candidates that touched at 32^3 but whose decoded part stays detached after the
     # snap, or has a piece that touches nothing: handed back only if too few others mesh (at

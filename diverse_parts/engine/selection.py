@@ -47,6 +47,20 @@ class CandidateScores:
     contact: np.ndarray          # [m] bool: touches the assembly
     volume: np.ndarray           # [m] occupied voxels of the placed part
     reasons: list[str] = field(default_factory=list)
+    # [m] each candidate's overlap limit (by its label, see overlap_limits); None: max_overlap
+    limit: np.ndarray | None = None
+
+    def overlaps(self, cfg: FilterConfig) -> np.ndarray:
+        """[m] bool: overlapping the assembly by more than the candidate's limit."""
+        return self.overlap > (cfg.max_overlap if self.limit is None else self.limit)
+
+
+def overlap_limits(labels: list[str], learned: dict[str, float], cfg: FilterConfig
+                   ) -> np.ndarray:
+    """[m] overlap limit of candidates labelled ``labels``: the bundle's ``learned`` limit of the
+    label (how far its real parts pass into the rest of their shape: wing roots through a
+    fuselage), never stricter than ``cfg.max_overlap``."""
+    return np.array([max(cfg.max_overlap, float(learned.get(lb, 0.0))) for lb in labels])
 
 
 def placement_scores(placed: np.ndarray, assembly: np.ndarray, cfg: FilterConfig
@@ -82,7 +96,8 @@ def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: Fi
     if allowed is not None:
         stats.label = int((ok & ~allowed).sum())
         ok &= allowed
-    over = ok & (scores.overlap > cfg.max_overlap)
+    too_deep = scores.overlaps(cfg)
+    over = ok & too_deep
     stats.overlap = int(over.sum())
     ok &= ~over
     floating = ok & ~np.asarray(scores.contact, dtype=bool)
@@ -122,7 +137,7 @@ def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: Fi
         # a wanted label (requested, or one the assembly lacks) before any placement concern.
         rest = [i for i in range(m) if i not in chosen and not empty[i]]
         rest.sort(key=lambda i: (allowed is not None and not allowed[i],
-                                 scores.overlap[i] > cfg.max_overlap, not scores.contact[i],
+                                 bool(too_deep[i]), not scores.contact[i],
                                  -min_dist(i)))
         for i in rest[: n - len(chosen)]:
             chosen.append(i)

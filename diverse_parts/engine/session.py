@@ -78,7 +78,8 @@ def load_models(bundle: Path, device: str = "cpu") -> tuple[Models, dict]:
                     localizer_geometry=mods["localizer_geometry_only"], decoder=mods["decoder"],
                     classifier=mods["classifier"], psns=psns, labels=labels,
                     assembly_aware=use_aware,
-                    refiner=mods.get("refiner") if use_aware else None)
+                    refiner=mods.get("refiner") if use_aware else None,
+                    overlap_limit=dict((manifest.get("dataset") or {}).get("part_overlap") or {}))
     prior = mods.get("prior")
     return models, {"manifest": manifest, "prior": prior}
 

@@ -158,6 +158,22 @@ class Localizer(nn.Module):
         return frames.place_volume(vol, s, t, out_res), s, t
 
 
+def recon_loss(logits: Tensor, part: Tensor, recon: str = "bce", iou_weight: float = 0.5
+               ) -> Tensor:
+    """Per-sample reconstruction loss ``[B]``: BCE (or MSE), plus with "bce+iou" a soft-IoU
+    term, the metric itself, weighted so that thin parts count."""
+    if recon in ("bce", "bce+iou"):
+        l_rec = F.binary_cross_entropy_with_logits(logits, part, reduction="none")
+    else:
+        l_rec = (torch.sigmoid(logits) - part) ** 2
+    l_rec = l_rec.flatten(1).mean(1)
+    if recon == "bce+iou":
+        p, g = torch.sigmoid(logits).flatten(1), part.flatten(1)
+        inter = (p * g).sum(1)
+        l_rec = l_rec + iou_weight * (1 - inter / (p + g - p * g).sum(1).clamp(min=1e-6))
+    return l_rec
+
+
 def pcn_losses(ae_logits: Tensor, part: Tensor, placed_gt: Tensor, s_hat: Tensor, t_hat: Tensor,
                s: Tensor, t: Tensor, recon: str = "bce", iou_weight: float = 0.5
                ) -> dict[str, Tensor]:
@@ -166,15 +182,7 @@ def pcn_losses(ae_logits: Tensor, part: Tensor, placed_gt: Tensor, s_hat: Tensor
     recon(part, reconstruction) + MSE(placed part, placed reconstruction) + |s - s_hat|
     + ||t - t_hat||_2 (a per-sample Euclidean norm, not one norm over the batch).
     """
-    if recon in ("bce", "bce+iou"):
-        l_rec = F.binary_cross_entropy_with_logits(ae_logits, part, reduction="none")
-    else:
-        l_rec = (torch.sigmoid(ae_logits) - part) ** 2
-    l_rec = l_rec.flatten(1).mean(1)
-    if recon == "bce+iou":  # soft IoU: the metric itself, weighted so thin parts count
-        p, g = torch.sigmoid(ae_logits).flatten(1), part.flatten(1)
-        inter = (p * g).sum(1)
-        l_rec = l_rec + iou_weight * (1 - inter / (p + g - p * g).sum(1).clamp(min=1e-6))
+    l_rec = recon_loss(ae_logits, part, recon, iou_weight)
     placed = frames.place_volume(torch.sigmoid(ae_logits), s_hat, t_hat, placed_gt.shape[-1])
     l_placed = ((placed - placed_gt) ** 2).flatten(1).mean(1)
     l_s = (s - s_hat).abs()
