@@ -257,6 +257,8 @@ def test_cli_on_three_shapes(tmp_path):
     assert r["details"]["diversity"]["cimle"]["rounds"] == 3
     mm = r["details"]["models"]
     assert 0 < mm["placed_iou"] <= mm["placed_iou_ceiling"] + 0.05 and mm["pcn_iou"] > 0.3
+    # placed IoU is of the decoder's part (what a suggestion's mesh is); the voxel one beside it
+    assert 0 < mm["placed_iou_voxel"] <= 1 and 0 < mm["placed_iou_gt_placement_voxel"] <= 1
     assert mm["placement_translation_error"] < mm["geometry_only_placement_translation_error"]
     # the decoder is scored on every test part, and recovers these procedural parts' shape
     assert mm["decoder_iou_parts"] == mm["n_test_parts"] and 0.3 < mm["decoder_iou"] <= 1.0

@@ -506,12 +506,11 @@ MODEL_KEYS = ("pcn_iou", "decoder_iou", "decoder_iou_parts", "placement_translat
               "placement_scale_error", "placed_iou", "placed_iou_voxel", "placed_iou_32",
               "placed_iou_ceiling", "placed_iou_gt_placement", "placed_iou_gt_placement_voxel",
               "geometry_only_placement_translation_error", "geometry_only_placement_scale_error",
-              "geometry_only_placed_iou", "geometry_only_placed_iou_voxel",
-              "geometry_only_placed_iou_32")
+              "geometry_only_placed_iou", "geometry_only_placed_iou_32")
 # with a placement refiner: the assembly-aware head's own figures, before its corrections
 UNREFINED_KEYS = tuple(f"unrefined_{k}" for k in ("placement_translation_error",
                                                   "placement_scale_error", "placed_iou",
-                                                  "placed_iou_voxel", "placed_iou_32"))
+                                                  "placed_iou_32"))
 
 
 def update_manifest(session, mm: dict | None, command: str, ds) -> None:
@@ -533,7 +532,8 @@ def update_manifest(session, mm: dict | None, command: str, ds) -> None:
     man["dataset"] = {**man.get("dataset", {}), "label_frequency": label_frequency(ds),
                       "part_overlap": part_overlap(ds)}
     if mm is not None:
-        keys = MODEL_KEYS + tuple(k for k in UNREFINED_KEYS if k in mm)
+        keys = tuple(k for k in MODEL_KEYS if k in mm) + tuple(k for k in UNREFINED_KEYS
+                                                               if k in mm)
         metrics = {k: v for k, v in man.get("metrics", {}).items() if k not in UNREFINED_KEYS}
         man["metrics"] = {**metrics, **{k: mm[k] for k in keys}}
         man["metrics_remeasured"] = {"keys": list(keys), "command": command}

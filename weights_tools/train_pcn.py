@@ -305,7 +305,8 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
     part is what a suggestion shows instead: the decoder's surface at the placement
     (``placed_decoder_occupancy``), so ``placed_iou`` and ``placed_iou_gt_placement`` are
     that, and the reconstruction's figures move to ``placed_iou_voxel`` and
-    ``placed_iou_gt_placement_voxel`` (for every head's prefix).
+    ``placed_iou_gt_placement_voxel``. Only for the assembly-aware head as placed (refined):
+    decoding costs ~0.3 s a part; the other heads' ``*placed_iou`` stay voxel figures.
     """
     ae.eval()
     loc_aware.eval()
@@ -340,7 +341,7 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
                                    gt64).cpu())
             acc[key][3].append(iou(binarize(frames.place_volume(rec, s_hat, t_hat, RES)),
                                    gt32).cpu())
-            if decoder is not None:
+            if decoder is not None and key == "":  # ~0.3 s a part: the head that ships
                 acc[key][4].append(iou(placed_decoder_occupancy(decoder, z, rec, s_hat, t_hat,
                                                                 r64), gt64).cpu())
         part64 = torch.from_numpy(_unpack(data.part64[i], r64)[:, None]).float().to(device)
@@ -359,9 +360,9 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
     for key, (te, se, pi, pi32, pid) in acc.items():
         out[f"{key}placement_translation_error"] = float(torch.cat(te).mean())
         out[f"{key}placement_scale_error"] = float(torch.cat(se).median())
-        out[f"{key}placed_iou{voxel}"] = float(torch.cat(pi).mean())
+        out[f"{key}placed_iou{voxel if pid else ''}"] = float(torch.cat(pi).mean())
         out[f"{key}placed_iou_32"] = float(torch.cat(pi32).mean())
-        if decoder is not None:
+        if pid:
             out[f"{key}placed_iou"] = float(torch.cat(pid).mean())
     return out
 
