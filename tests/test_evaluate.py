@@ -285,3 +285,18 @@ def test_cli_on_three_shapes(tmp_path):
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--sections", "models", "--update-manifest"])
     assert rc == 2 and (bundle / "manifest.json").read_bytes() == before
+
+
+def test_update_manifest_writes_the_dataset_summary_before_the_rounds_read_it(ds):
+    """A bundle whose manifest lacks the overlap limits (trained before them) is stale, so
+    ``--update-manifest`` writes its dataset summary before the suggestion rounds run; one
+    with the dataset's own figures is not."""
+    from types import SimpleNamespace
+
+    from weights_tools.train import label_frequency, part_overlap
+
+    fresh = {"label_frequency": label_frequency(ds), "part_overlap": part_overlap(ds)}
+    assert not E.dataset_summary_stale(SimpleNamespace(manifest={"dataset": fresh}), ds)
+    old = {"dataset": {"label_frequency": fresh["label_frequency"]}}
+    assert E.dataset_summary_stale(SimpleNamespace(manifest=old), ds)
+    assert fresh["part_overlap"] and all(0 <= v <= 1 for v in fresh["part_overlap"].values())

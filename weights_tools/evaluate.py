@@ -513,6 +513,16 @@ UNREFINED_KEYS = tuple(f"unrefined_{k}" for k in ("placement_translation_error",
                                                   "placed_iou_32"))
 
 
+def dataset_summary_stale(session, ds) -> bool:
+    """Whether the bundle's manifest lacks, or differs from, the dataset figures suggestion
+    rounds read (training-split label frequencies and per-label overlap limits)."""
+    from .train import label_frequency, part_overlap
+
+    have = session.manifest.get("dataset") or {}
+    return (have.get("label_frequency") != label_frequency(ds)
+            or have.get("part_overlap") != part_overlap(ds))
+
+
 def update_manifest(session, mm: dict | None, command: str, ds) -> None:
     """Write re-measured model figures (``mm``, the models section; None when it did not run)
     into the bundle's manifest "metrics", and the training split's label frequencies into its
@@ -681,6 +691,12 @@ def run(args) -> dict:
     torch.manual_seed(0)
     ds = load_dataset(args.data)
     session = open_session(args.category, args.weights)
+    if args.update_manifest and dataset_summary_stale(session, ds):
+        # The rounds read the manifest's dataset summary (label frequencies, overlap limits):
+        # write it before they run, so that this run scores the bundle as it will ship.
+        update_manifest(session, None, command_line(args), ds)
+        log(f"dataset summary of {session.bundle / 'manifest.json'} brought up to date first")
+        session = open_session(args.category, args.weights)
     psns = [p for p in (args.psn or session.psn_kinds) if p in session.psn_kinds]
     result: dict = {"category": args.category, "n": int(n), "psns": psns,
                     "weights": str(args.weights), "data": str(args.data),
