@@ -150,8 +150,8 @@ def test_rounds_place_with_the_shipped_refiner(session):
     reach = cfg.steps * cfg.max_step
     assert torch.all((s1 / s0).log().abs() <= reach + 1e-5)
     assert torch.all((t1 - t0).abs() <= reach * s1.max() * np.exp(reach) + 1e-5)
-    before = refined._rules(vox, s0, t0)
-    after = refined._rules(vox, s1, t1.float())
+    before = refined._rules(list(range(8)), vox, s0, t0)
+    after = refined._rules(list(range(8)), vox, s1, t1.float())
     assert not (before & ~after).any()  # no rule the head kept is broken by a kept correction
     rnd = session.suggest(Assembly([seat()]), n=4, model="cimle", seed=0)
     assert rnd.filter_stats["refined"] + rnd.filter_stats["refine_undone"] >= 4
