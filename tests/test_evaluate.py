@@ -293,10 +293,12 @@ def test_update_manifest_writes_the_dataset_summary_before_the_rounds_read_it(ds
     with the dataset's own figures is not."""
     from types import SimpleNamespace
 
-    from weights_tools.train import label_frequency, part_overlap
+    from weights_tools.train import dataset_figures, label_frequency, part_overlap
 
     fresh = {"label_frequency": label_frequency(ds), "part_overlap": part_overlap(ds)}
-    assert not E.dataset_summary_stale(SimpleNamespace(manifest={"dataset": fresh}), ds)
+    figures = dataset_figures(ds)
+    assert figures == fresh
+    assert not E.dataset_summary_stale(SimpleNamespace(manifest={"dataset": fresh}), figures)
     old = {"dataset": {"label_frequency": fresh["label_frequency"]}}
-    assert E.dataset_summary_stale(SimpleNamespace(manifest=old), ds)
+    assert E.dataset_summary_stale(SimpleNamespace(manifest=old), figures)
     assert fresh["part_overlap"] and all(0 <= v <= 1 for v in fresh["part_overlap"].values())

@@ -513,23 +513,22 @@ UNREFINED_KEYS = tuple(f"unrefined_{k}" for k in ("placement_translation_error",
                                                   "placed_iou_32"))
 
 
-def dataset_summary_stale(session, ds) -> bool:
-    """Whether the bundle's manifest lacks, or differs from, the dataset figures suggestion
-    rounds read (training-split label frequencies and per-label overlap limits)."""
-    from .train import label_frequency, part_overlap
-
+def dataset_summary_stale(session, figures: dict) -> bool:
+    """Whether the bundle's manifest lacks, or differs from, the dataset ``figures``
+    (``train.dataset_figures``) that suggestion rounds read."""
     have = session.manifest.get("dataset") or {}
-    return (have.get("label_frequency") != label_frequency(ds)
-            or have.get("part_overlap") != part_overlap(ds))
+    return any(have.get(k) != v for k, v in figures.items())
 
 
-def update_manifest(session, mm: dict | None, command: str, ds) -> None:
+def update_manifest(session, mm: dict | None, command: str, ds, figures: dict | None = None
+                    ) -> None:
     """Write re-measured model figures (``mm``, the models section; None when it did not run)
     into the bundle's manifest "metrics", and the training split's label frequencies into its
     "dataset" (what automated synthesis plans label sets from). Weights untouched; the file
     table is rebuilt and verified by load_bundle. Only from the dataset the bundle was trained
-    on: its test split is what the manifest's figures mean."""
-    from .train import label_frequency, part_overlap
+    on: its test split is what the manifest's figures mean. ``figures``: the dataset's
+    ``train.dataset_figures``, when the caller has them already."""
+    from .train import dataset_figures
 
     want, dataset_hash = session.manifest.get("dataset_hash"), ds.meta.get("hash")
     if not want or dataset_hash != want:
@@ -539,8 +538,7 @@ def update_manifest(session, mm: dict | None, command: str, ds) -> None:
     man = dict(session.manifest)
     man.pop("models", None)
     man.pop("files", None)
-    man["dataset"] = {**man.get("dataset", {}), "label_frequency": label_frequency(ds),
-                      "part_overlap": part_overlap(ds)}
+    man["dataset"] = {**man.get("dataset", {}), **(figures or dataset_figures(ds))}
     if mm is not None:
         keys = tuple(k for k in MODEL_KEYS if k in mm) + tuple(k for k in UNREFINED_KEYS
                                                                if k in mm)
@@ -691,10 +689,15 @@ def run(args) -> dict:
     torch.manual_seed(0)
     ds = load_dataset(args.data)
     session = open_session(args.category, args.weights)
-    if args.update_manifest and dataset_summary_stale(session, ds):
+    figures = None
+    if args.update_manifest:
+        from .train import dataset_figures
+
+        figures = dataset_figures(ds)
+    if figures is not None and dataset_summary_stale(session, figures):
         # The rounds read the manifest's dataset summary (label frequencies, overlap limits):
         # write it before they run, so that this run scores the bundle as it will ship.
-        update_manifest(session, None, command_line(args), ds)
+        update_manifest(session, None, command_line(args), ds, figures)
         log(f"dataset summary of {session.bundle / 'manifest.json'} brought up to date first")
         session = open_session(args.category, args.weights)
     psns = [p for p in (args.psn or session.psn_kinds) if p in session.psn_kinds]
@@ -737,7 +740,7 @@ def run(args) -> dict:
         result["models"] = model_metrics(session, ds)
         st.lap("models", t0)
     if args.update_manifest:
-        update_manifest(session, result.get("models"), result["command"], ds)
+        update_manifest(session, result.get("models"), result["command"], ds, figures)
         log(f"updated {session.bundle / 'manifest.json'}")
     st.timings["total"] = time.perf_counter() - t_start
     result["timings_s"] = st.timings

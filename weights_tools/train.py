@@ -55,8 +55,7 @@ def dataset_summary(ds, path: str) -> dict:
     out["n_train_shapes"] = len(split.get("train", []))
     out["n_test_shapes"] = len(split.get("test", []))
     if split.get("train") and hasattr(ds, "parts_of_shape"):
-        out["label_frequency"] = label_frequency(ds)
-        out["part_overlap"] = part_overlap(ds)
+        out.update(dataset_figures(ds))
     out["path"] = str(path)
     return out
 
@@ -101,6 +100,12 @@ def part_overlap(ds, quantile: float = OVERLAP_QUANTILE) -> dict[str, float]:
             sc = placement_scores(placed[j:j + 1], asm, cfg)
             by_label.setdefault(ds.label_name(p), []).append(float(sc.overlap[0]))
     return {lb: round(float(np.quantile(v, quantile)), 4) for lb, v in sorted(by_label.items())}
+
+
+def dataset_figures(ds) -> dict:
+    """What suggestion rounds read from a manifest's "dataset": the training split's label
+    frequencies (label plans) and per-label overlap limits (the selection filter)."""
+    return {"label_frequency": label_frequency(ds), "part_overlap": part_overlap(ds)}
 
 
 def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,
