@@ -269,6 +269,19 @@ def test_pipeline_pcn_decoder_export_on_toy_data(tmp_path):
               "geometry_only_placed_iou", "geometry_only_placement_translation_error",
               "geometry_only_placement_scale_error"):
         assert 0.0 <= m[k] < 10, k
+    # per label: the split of the same per-part figures (part-weighted means give them back)
+    ae, aw, geo = (weights.load_module(tmp_path / "weights", n)
+                   for n in ("pcn", "localizer", "localizer_geometry_only"))
+    labels = ["seat", "back", "legs"] * 6
+    ev = train_pcn.evaluate_placement(ae, aw, geo, data, data.test, "cpu", labels=labels)
+    by = ev["by_label"]
+    assert set(by) == {"seat", "back", "legs"} and sum(v["parts"] for v in by.values()) == 6
+    for k, total in (("placed_iou", "placed_iou"),
+                     ("placed_iou_gt_placement", "placed_iou_gt_placement"),
+                     ("translation_error", "placement_translation_error")):
+        assert sum(v[k] * v["parts"] for v in by.values()) / 6 == pytest.approx(ev[total])
+    for v in by.values():
+        assert max(v["translation_error_xyz"]) <= v["translation_error"] + 1e-6
     d = train_pcn.train_decoder(
         tmp_path, data, (ds.parts["sample_points"], ds.parts["sample_occ"]),
         cfg=ImplicitConfig(latent_dim=16, hidden=(16, 16)),

@@ -230,6 +230,17 @@ def render_section(category: str, r: dict) -> str:
                   f"{mm['unrefined_placed_iou']:.3f} at 64^3 "
                   f"({'mesh' if 'unrefined_placed_iou_voxel' in mm else 'voxel'}) and "
                   f"{mm['unrefined_placed_iou_32']:.3f} at 32^3."]
+        if mm.get("by_label"):
+            kind = "mesh" if "placed_iou_voxel" in mm else "voxel"
+            L += ["", f"Per label, the assembly-aware head as shipped (placed IoU at 64^3, {kind}; "
+                  "translation error in shape units, mean absolute per axis):", "",
+                  "| label | parts | placed IoU | at GT placement | translation error | x | y | z |",
+                  "|---|---|---|---|---|---|---|---|"]
+            for name, v in mm["by_label"].items():
+                x, y, z = v["translation_error_xyz"]
+                L.append(f"| {name} | {v['parts']} | {v['placed_iou']:.3f} | "
+                         f"{v['placed_iou_gt_placement']:.3f} | {v['translation_error']:.4f} | "
+                         f"{x:.4f} | {y:.4f} | {z:.4f} |")
     if any(k in r for k in ("diversity", "synthesis", "placement")):
         L += ["", "### Targets", ""] + check_targets(r)
     t = r["timings_s"]

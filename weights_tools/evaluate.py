@@ -491,8 +491,9 @@ def model_metrics(session, ds) -> dict:
     if aware is None:
         raise engine_weights.WeightsError(f"{session.bundle}: no assembly-aware localiser")
     ae, dec = session.models.autoencoder, session.models.decoder
+    labels = [ds.label_name(p) for p in range(len(ds.label))]
     out = evaluate_placement(ae, aware, session.models.localizer_geometry, data, data.test, "cpu",
-                             refiner=session.models.refiner, decoder=dec)
+                             refiner=session.models.refiner, decoder=dec, labels=labels)
     z = _part_latents(ae, data, "cpu")
     priors = _voxel_priors(ae, z, "cpu") if dec.cfg.voxel_prior else None
     out["decoder_iou"] = evaluate_decoder(dec, z, data, data.test, "cpu", priors=priors)

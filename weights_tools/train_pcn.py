@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -225,12 +226,15 @@ def _save_ckpt(path: Path, state: dict) -> None:
     tmp.replace(path)
 
 
-def _load_ckpt(path: Path, config: dict) -> dict | None:
+def _load_ckpt(path: Path, config: dict, quiet: bool = False) -> dict | None:
+    """The checkpoint at ``path`` if it was made with ``config`` (``quiet``: a probe, which
+    says nothing when it was not)."""
     if not path.is_file():
         return None
     state = torch.load(path, weights_only=True, map_location="cpu")
     if state.get("config") != json.dumps(config, sort_keys=True):
-        print(f"[resume] {path} was made with another config: starting afresh")
+        if not quiet:
+            print(f"[resume] {path} was made with another config: starting afresh")
         return None
     return state
 
@@ -288,7 +292,8 @@ def placed_decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, s: torch.T
 
 @torch.no_grad()
 def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, device,
-                       bs: int = 32, refiner=None, decoder=None) -> dict:
+                       bs: int = 32, refiner=None, decoder=None,
+                       labels: Sequence[str] | None = None) -> dict:
     """Placement metrics on test parts (fractions), each part placed given the rest of its shape.
 
     As at suggestion time the heads see the PCN's reconstruction, and the placed-part IoU is
@@ -307,11 +312,14 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
     that, and the reconstruction's figures move to ``placed_iou_voxel`` and
     ``placed_iou_gt_placement_voxel``. Only for the assembly-aware head as placed (refined):
     decoding costs ~0.3 s a part; the other heads' ``*placed_iou`` stay voxel figures.
+
+    ``labels`` (each part's label name, indexed like the dataset's parts): also ``by_label``,
+    the shipped head's figures per label (which parts the rest of their shape places badly).
     """
     ae.eval()
     loc_aware.eval()
     loc_geo.eval()
-    acc = {k: ([], [], [], [], []) for k in ("", "geometry_only_")
+    acc = {k: ([], [], [], [], [], []) for k in ("", "geometry_only_")
            + (("unrefined_",) if refiner is not None else ())}
     if refiner is not None:
         refiner.eval()
@@ -336,6 +344,7 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
             preds[""] = refiner.refine(rec, assembly_batch(data, i).to(device), *preds[""])
         for key, (s_hat, t_hat) in preds.items():
             acc[key][0].append(torch.linalg.vector_norm(t_hat - t, dim=1).cpu())
+            acc[key][5].append((t_hat - t).abs().cpu())
             acc[key][1].append(((s_hat - s).abs() / s).cpu())
             acc[key][2].append(iou(binarize(frames.place_volume(rec, s_hat, t_hat, r64)),
                                    gt64).cpu())
@@ -357,13 +366,32 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
     if decoder is not None:
         out["placed_iou_gt_placement_voxel"] = out["placed_iou_gt_placement"]
         out["placed_iou_gt_placement"] = float(torch.cat(gt_place_dec).mean())
-    for key, (te, se, pi, pi32, pid) in acc.items():
+    if labels is not None:
+        te, _, pi, _, pid, txyz = acc[""]
+        out["by_label"] = placement_by_label(
+            [labels[int(p)] for p in idx], torch.cat(pid or pi),
+            torch.cat(gt_place_dec or gt_place), torch.cat(te), torch.cat(txyz))
+    for key, (te, se, pi, pi32, pid, _) in acc.items():
         out[f"{key}placement_translation_error"] = float(torch.cat(te).mean())
         out[f"{key}placement_scale_error"] = float(torch.cat(se).median())
         out[f"{key}placed_iou{voxel if pid else ''}"] = float(torch.cat(pi).mean())
         out[f"{key}placed_iou_32"] = float(torch.cat(pi32).mean())
         if pid:
             out[f"{key}placed_iou"] = float(torch.cat(pid).mean())
+    return out
+
+
+def placement_by_label(names: Sequence[str], placed: torch.Tensor, gt_placement: torch.Tensor,
+                       t_err: torch.Tensor, t_err_xyz: torch.Tensor) -> dict:
+    """Per label: parts, mean placed IoU, mean IoU at the true placement, mean translation
+    error and its mean absolute x, y, z components (shape units)."""
+    out = {}
+    for name in sorted(set(names)):
+        m = torch.tensor([n == name for n in names])
+        out[name] = {"parts": int(m.sum()), "placed_iou": float(placed[m].mean()),
+                     "placed_iou_gt_placement": float(gt_placement[m].mean()),
+                     "translation_error": float(t_err[m].mean()),
+                     "translation_error_xyz": [float(v) for v in t_err_xyz[m].mean(0)]}
     return out
 
 
@@ -590,7 +618,8 @@ def refine_reconstruction(run_dir: str | Path, data: PartData, device: str = "cp
                  "seed": seed, "recon_loss": tcfg.recon_loss, "iou_weight": tcfg.iou_weight}
     ckpt_path = run_dir / "ckpt" / "reconstruction.pt"
     done = (rec.get("extra") or {}).get("reconstruction")
-    if done and _load_ckpt(ckpt_path, {**stage_cfg, "from_sha256": done["from_sha256"]}):
+    if done and _load_ckpt(ckpt_path, {**stage_cfg, "from_sha256": done["from_sha256"]},
+                           quiet=True):
         stage_cfg["from_sha256"] = done["from_sha256"]  # re-run of this stage: resume it
     elif done:
         stage_cfg["history"] = done  # another schedule on top of an earlier one
@@ -753,6 +782,7 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
     eval_idx = data.test if not eval_parts or eval_parts >= len(data.test) else np.sort(
         erng.choice(data.test, eval_parts, replace=False))
     m = tcfg.points_per_part
+    z_spread = z_all[torch.from_numpy(data.train)].std(0) if tcfg.latent_noise else None
     for epoch in range(start, epochs):
         t0 = time.time()
         phase = 16 if epoch < e16 else 32 if epoch < e32 else 64
@@ -785,7 +815,11 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
                     pts = torch.cat([pts, s_pts[ti, k]], 1)
                     occ = torch.cat([occ, s_occ[ti, k]], 1)
             vox = None if priors is None else priors[torch.from_numpy(i)].float().to(device)
-            logits = dec(pts.to(device), z_all[i].to(device), vox)
+            z = z_all[i]
+            if z_spread is not None:
+                z = z + tcfg.latent_noise * z_spread * torch.from_numpy(
+                    rng.standard_normal(z.shape).astype(np.float32))
+            logits = dec(pts.to(device), z.to(device), vox)
             loss = F.binary_cross_entropy_with_logits(logits, occ.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
