@@ -47,27 +47,6 @@ def test_farthest_point_prefers_distinct_and_respects_existing():
     assert chosen == [3]
 
 
-def test_first_picks_spread_over_labels_then_farthest_point_as_before():
-    # candidates 0-2 are label 0 (2 is the farthest from 0), 3 is label 1 and nearer to 0
-    z = np.array([[0.0] * 4, [0.5] * 4, [1.0] * 4, [0.3] * 4])
-    labels = np.array([0, 0, 0, 1])
-    cfg = FilterConfig(min_latent_distance=0.001)
-    plain, _ = select_diverse(z, 4, scores(4), cfg)
-    assert plain == [0, 2, 1, 3]
-    spread, _ = select_diverse(z, 4, scores(4), cfg, labels=labels, spread=2)
-    assert spread[:2] == [0, 3]   # the first pick as before, then the unseen label
-    assert spread[2:] == [2, 1]   # past ``spread``: farthest point again
-    assert select_diverse(z, 4, scores(4), cfg, labels=labels, spread=0)[0] == plain
-    # an unseen label that fails a filter is not picked for it
-    sc = scores(4, contact=[1, 1, 1, 0])
-    assert select_diverse(z, 2, sc, cfg, labels=labels, spread=2)[0] == [0, 2]
-    # a near-duplicate of a shown part is not picked for its label either
-    z2 = np.array([[0.0] * 4, [1.0] * 4, [0.0005] * 4])
-    got, stats = select_diverse(z2, 3, scores(3), FilterConfig(min_latent_distance=0.01),
-                                labels=np.array([0, 0, 1]), spread=3)
-    assert got[:2] == [0, 1] and stats.duplicate == 1
-
-
 def test_placement_scores_measure_overlap_and_contact():
     asm = np.zeros((8, 8, 8), bool)
     asm[:4] = True

@@ -428,9 +428,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     # Rank every candidate (filter-passing ones first, most diverse first); mesh down the
     # ranking until n meshes exist: the implicit decoder can find a part empty that the
     # voxel decoder did not.
-    # The first n picks spread over labels: a round offers the kinds of part that fit.
     ranking, stats = select_diverse(z.numpy(), m, scores, filters, allowed=allowed,
-                                    existing=existing, labels=labels, spread=n)       # 7
+                                    existing=existing)                                # 7
     passing = stats.kept
     stats.kept = stats.fallback = 0
     lap("place", 0.3)

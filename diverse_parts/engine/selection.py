@@ -80,18 +80,12 @@ def placement_scores(placed: np.ndarray, assembly: np.ndarray, cfg: FilterConfig
 
 def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: FilterConfig,
                    allowed: np.ndarray | None = None, existing: np.ndarray | None = None,
-                   labels: np.ndarray | None = None, spread: int = 0,
                    ) -> tuple[list[int], FilterStats]:
     """Indices of the ``n`` candidates to show, and how often each filter fired.
 
     ``allowed`` masks candidates out (a requested label); ``existing`` are latents already shown
     (a reroll must differ from them). Candidates failing a filter are used, best first, only when
     too few pass; ``FilterStats.fallback`` counts those.
-
-    ``labels`` (each candidate's label) with ``spread`` > 0: among the first ``spread`` picks, a
-    passing candidate of a label not picked yet goes before a farther one of a picked label, so
-    a round shows the kinds of part the assembly can take (wings, a tail, engines) before a
-    second of one kind. The first pick is unchanged, and so is everything after ``spread``.
     """
     m = len(latents)
     stats = FilterStats(candidates=m)
@@ -128,13 +122,6 @@ def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: Fi
         # candidate, i.e. an ordinary sample of the PSN.
         dists = [min_dist(i) for i in pool]
         best = int(np.argmax(dists))
-        if labels is not None and len(chosen) < spread:
-            seen = {int(labels[j]) for j in chosen}
-            new = [k for k, i in enumerate(pool) if int(labels[i]) not in seen]
-            if new and dists[best] >= cfg.min_latent_distance:
-                best = max(new, key=lambda k: dists[k])
-                if dists[best] < cfg.min_latent_distance:  # a duplicate: the plain pick
-                    best = int(np.argmax(dists))
         if dists[best] < cfg.min_latent_distance:
             dup.update(pool)  # everything left duplicates something shown
             break
