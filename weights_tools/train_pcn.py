@@ -782,7 +782,6 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
     eval_idx = data.test if not eval_parts or eval_parts >= len(data.test) else np.sort(
         erng.choice(data.test, eval_parts, replace=False))
     m = tcfg.points_per_part
-    z_spread = z_all[torch.from_numpy(data.train)].std(0) if tcfg.latent_noise else None
     for epoch in range(start, epochs):
         t0 = time.time()
         phase = 16 if epoch < e16 else 32 if epoch < e32 else 64
@@ -815,11 +814,7 @@ def train_decoder(run_dir: str | Path, data: PartData, samples: tuple | None = N
                     pts = torch.cat([pts, s_pts[ti, k]], 1)
                     occ = torch.cat([occ, s_occ[ti, k]], 1)
             vox = None if priors is None else priors[torch.from_numpy(i)].float().to(device)
-            z = z_all[i]
-            if z_spread is not None:
-                z = z + tcfg.latent_noise * z_spread * torch.from_numpy(
-                    rng.standard_normal(z.shape).astype(np.float32))
-            logits = dec(pts.to(device), z.to(device), vox)
+            logits = dec(pts.to(device), z_all[i].to(device), vox)
             loss = F.binary_cross_entropy_with_logits(logits, occ.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -111,9 +111,6 @@ class DecoderTrainConfig(ConfigBase):
     # on dataset near-surface/uniform samples mixed with 64^3 voxel centres
     frac_16: float = 0.1
     frac_32: float = 0.25
-    # Gaussian noise on the latents during training, as a fraction of each dimension's spread
-    # over the training parts: test latents are the encoder's guesses, not the ones it fit
-    latent_noise: float = 0.0
 
 
 @dataclass
