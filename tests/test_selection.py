@@ -47,6 +47,27 @@ def test_farthest_point_prefers_distinct_and_respects_existing():
     assert chosen == [3]
 
 
+def test_meshing_order_looks_for_an_unshown_label_while_one_passes():
+    from types import SimpleNamespace
+
+    from diverse_parts.engine.pipeline import label_spread_order
+
+    names = ["back", "back", "legs", "back", "arms", "arms"]
+    ranking = [0, 1, 3, 2, 4, 5]           # candidate 5 is past ``passing`` (fails a filter)
+    shown: list = []
+    order = []
+    for rank, i in label_spread_order(ranking, 5, names, shown, n=4):
+        order.append(i)
+        if i != 2:                          # legs come out held back / empty: not shown
+            shown.append(SimpleNamespace(label=names[i]))
+        if len(shown) == 4:
+            break
+    # first as ranked; then the unshown legs (held), then arms; then the ranking again
+    assert order == [0, 2, 4, 1, 3]
+    # nothing moves before a suggestion is in, and with n = 1 the order is the ranking's
+    assert [i for _, i in label_spread_order(ranking, 5, names, [], n=1)] == ranking
+
+
 def test_placement_scores_measure_overlap_and_contact():
     asm = np.zeros((8, 8, 8), bool)
     asm[:4] = True

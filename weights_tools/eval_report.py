@@ -190,8 +190,10 @@ def render_section(category: str, r: dict) -> str:
     if mm:
         man = mm.get("manifest", {})
         refined = "unrefined_placed_iou" in mm
-        L += ["", "### Model metrics on the test split (issue 4)", "",
-              f"{mm['n_test_parts']} test parts, each placed given the rest of its shape; the heads "
+        L += ["", "### Model metrics on the test split (issue 4)", ""]
+        if r.get("models_command"):  # measured by a run of its own, on the same bundle and data
+            L += [f"Regenerate: `{r['models_command']}`.", ""]
+        L += [f"{mm['n_test_parts']} test parts, each placed given the rest of its shape; the heads "
               "see the PCN reconstruction. Placed IoU (mesh) = the implicit decoder's part, what a "
               "suggestion's mesh is, read at the 64^3 shape-grid voxel centres at the predicted "
               "(s, t), vs the ground-truth placed part; placed IoU (voxel) = the PCN's 32^3 "

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -267,6 +267,27 @@ class RefinedPlacements:
 
 # ---- 8-9. mesh and return --------------------------------------------------------------------
 
+def label_spread_order(ranking: list[int], passing: int, names: Sequence[str],
+                       shown: list[Suggestion], n: int) -> Iterator[tuple[int, int]]:
+    """(rank, candidate) in the order to mesh them: down the ranking, except that a passing
+    candidate (rank < ``passing``) whose label (``names``, per candidate) is not among
+    ``shown`` (the round's suggestions so far, read at each step) goes first while one
+    remains. A meshed part can be held back (detached) or come out empty, so the ranking's own
+    label spread is not enough. At most ``n`` candidates are taken out of order, bounding the
+    extra decodes. Nothing moves before the first suggestion is in, so a round with n = 1
+    meshes as before."""
+    left = list(range(len(ranking)))
+    jumps = 0
+    while left:
+        seen = {s.label for s in shown}
+        q = left[0]
+        if shown and jumps < n:
+            q = next((r for r in left if r < passing and names[ranking[r]] not in seen), q)
+            jumps += q != left[0]
+        left.remove(q)
+        yield q, ranking[q]
+
+
 @torch.no_grad()
 def mesh_latent(models: Models, z: torch.Tensor, resolution: int,
                 vox: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -441,7 +462,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     # snap, or has a piece that touches nothing: handed back only if too few others mesh (at
     # most max(n, 4) of them, bounding the extra decodes; automated synthesis asks for n = 1).
     held: list[Suggestion] = []
-    for rank, i in enumerate(ranking):
+    names = [models.labels[int(lb)] for lb in labels]
+    for rank, i in label_spread_order(ranking, passing, names, suggestions, n):
         if len(suggestions) == n:
             break
         try:
