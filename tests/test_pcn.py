@@ -294,6 +294,22 @@ def test_pipeline_pcn_decoder_export_on_toy_data(tmp_path):
     assert "decoder_iou" in man["metrics"] and "pcn_iou" in man["metrics"]
     b = weights.load_bundle(tmp_path / "bundle")
     assert b["modules"]["localizer"].cfg.assembly_aware
+    # the placement sampler reads the trained head's features; added on top of the bundle, it
+    # leaves every other file and manifest field as they were
+    from weights_tools.train_sampler import SamplerTrainConfig, train_sampler
+
+    sm = train_sampler(tmp_path, data, tcfg=SamplerTrainConfig(epochs=3, draws=2),
+                       progress=False)
+    assert np.isfinite(sm["sampler_test_nll"]) and sm["sampler_seconds"] >= 0
+    before = {f: h for f, h in man["files"].items()}
+    man2 = export.add_to_bundle(tmp_path, tmp_path / "bundle", "placement_sampler", "sampler")
+    assert {f: man2["files"][f] for f in before} == before
+    assert set(man2["files"]) - set(before) == {"placement_sampler.json",
+                                                 "placement_sampler.safetensors"}
+    assert man2["metrics"]["sampler_test_nll"] == sm["sampler_test_nll"]
+    assert man2["metrics"]["pcn_iou"] == man["metrics"]["pcn_iou"]
+    assert weights.load_bundle(tmp_path / "bundle")["modules"]["placement_sampler"].cfg.in_dim \
+        == 16 + 16
     # resuming a finished stage trains nothing more and gives the same metrics
     m2 = train_pcn.train_pcn(
         tmp_path, data, ae_cfg=AutoencoderConfig(channels=(4, 8, 8, 16), latent_dim=16),

@@ -89,6 +89,35 @@ def unpack(bundle: str | Path, run: str | Path) -> dict:
     return info
 
 
+def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) -> dict:
+    """Copy one model a run trained on top of a shipped bundle (``unpack``, then a stage such
+    as the placement sampler) into that bundle: every other file and manifest field stays as
+    it is; the stage's metrics and training time join the manifest's."""
+    run, bundle = Path(run), Path(bundle)
+    info = json.loads((bundle / weights.MANIFEST).read_text())
+    weights.load_bundle(bundle)  # only a bundle that verifies is added to
+    _copy_verified(run / "weights", bundle, name)
+
+    def _j(fname):
+        p = run / fname
+        return json.loads(p.read_text()) if p.is_file() else {}
+
+    info.setdefault("metrics", {}).update(_j("metrics.json").get(stage, {}))
+    seconds = _j("timings.json").get(stage)
+    if seconds is not None:
+        info.setdefault("training_seconds", {})[stage] = seconds
+    info = {k: v for k, v in info.items() if k not in ("models", "files", "bytes")}
+    man = weights.write_manifest(bundle, info)
+    total = sum((bundle / f).stat().st_size for f in man["files"]) + (
+        bundle / weights.MANIFEST).stat().st_size
+    if total > MAX_BYTES:
+        raise weights.WeightsError(f"{bundle}: bundle is {total / 2**20:.1f} MiB, over "
+                                   f"{MAX_BYTES / 2**20:.0f} MiB")
+    weights.load_bundle(bundle)
+    man["bytes"] = total
+    return man
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m weights_tools export")
     ap.add_argument("--run", required=True)
@@ -96,7 +125,16 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--category", default=None)
     ap.add_argument("--unpack", action="store_true",
                     help="the other way: make run folder --run from bundle --out")
+    ap.add_argument("--add", default=None, metavar="NAME",
+                    help="copy only model NAME (trained by --stage, default: its stage "
+                         "'sampler' for placement_sampler) from --run into bundle --out")
+    ap.add_argument("--stage", default=None, help="with --add: the stage that trained it")
     a = ap.parse_args(argv)
+    if a.add:
+        stage = a.stage or {"placement_sampler": "sampler"}.get(a.add, a.add)
+        man = add_to_bundle(a.run, a.out, a.add, stage)
+        print(f"added {a.add} to {a.out} ({man['bytes'] / 2**20:.2f} MiB)")
+        return 0
     if a.unpack:
         info = unpack(a.out, a.run)
         print(f"unpacked {sorted(info['models'])} from {a.out} into {a.run}")

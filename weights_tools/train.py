@@ -1,7 +1,7 @@
 """``python -m weights_tools train``: train one category's models stage by stage.
 
     python -m weights_tools train --category chair --data data/chair --out runs/chair \
-        --stage pcn|refiner|decoder|psn|prior|placement|all --psn mdn,cgan,cimle,cddpm --device cpu \
+        --stage pcn|refiner|sampler|decoder|psn|prior|placement|all --psn mdn,cgan,cimle,cddpm --device cpu \
         --epochs-scale 1 --seed 0
 
 Stages write their final weights to ``<out>/weights`` (engine.weights format), resumable
@@ -21,8 +21,9 @@ import numpy as np
 import torch
 
 # what --stage all runs, in this order; the refiner (train_refiner) learns to correct the
-# pcn stage's assembly-aware head, so it follows that stage (and must re-run after "placement")
-STAGES = ("pcn", "refiner", "decoder", "psn", "prior")
+# pcn stage's assembly-aware head, so it follows that stage (and must re-run after "placement"),
+# as must the placement sampler (train_sampler), which reads that head's features
+STAGES = ("pcn", "refiner", "sampler", "decoder", "psn", "prior")
 # Optional: more localiser-only epochs at a lower rate on a trained pcn stage (train_pcn's
 # refine_placement); it leaves the autoencoder alone, so later stages need not re-run.
 # "reconstruction" (refine_reconstruction): more epochs for the PCN's voxel decoder alone; the
@@ -121,7 +122,8 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
     for stage in stages:
         seed_everything(seed)
         t0 = time.time()
-        if stage in ("pcn", "decoder", "placement", "refiner", "reconstruction") and data is None:
+        if stage in ("pcn", "decoder", "placement", "refiner", "reconstruction", "sampler") \
+                and data is None:
             t1 = time.time()
             data = train_pcn.prepare_data(ds)
             print(f"[data] {data.part32.shape[0]} parts ({len(data.train)} train, "
@@ -139,6 +141,10 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
 
             results[stage] = train_refiner(out, data, device, seed, epochs_scale,
                                            warm_start=warm_start)
+        elif stage == "sampler":
+            from weights_tools.train_sampler import train_sampler
+
+            results[stage] = train_sampler(out, data, device, seed, epochs_scale)
         elif stage == "decoder":
             try:
                 samples = (train_pcn._get(ds, "parts", "sample_points"),

@@ -128,15 +128,18 @@ def resolve_weights_dir(pref_dir: str | None, package: str | None = None) -> str
 
 
 def get_session(category: str, device: str = "cpu", weights_dir: str = "",
-                threads: int | None = None, snap: bool = True) -> Session:
-    """One Session per (category, device, weights dir, snap), loaded once (may take a second)."""
-    key = (category, device.lower(), weights_dir or "", bool(snap))
+                threads: int | None = None, snap: bool = True, vary_placement: bool = True
+                ) -> Session:
+    """One Session per (category, device, weights dir, snap, placement draws), loaded once (may
+    take a second)."""
+    key = (category, device.lower(), weights_dir or "", bool(snap), bool(vary_placement))
     with _sessions_lock:
         session = _sessions.get(key)
         if session is None:
             filters = FilterConfig() if snap else FilterConfig(snap_voxels=0.0)
             session = Session(category, weights_dir=weights_dir or None, device=device.lower(),
-                              threads=threads or None, filters=filters)
+                              threads=threads or None, filters=filters,
+                              vary_placement=vary_placement)
             _sessions[key] = session
         return session
 

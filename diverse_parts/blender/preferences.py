@@ -18,7 +18,8 @@ def get_preferences(context: bpy.types.Context | None = None) -> "DP_AddonPrefer
 
 
 def session_options(context: bpy.types.Context | None = None) -> dict:
-    """What the engine Session is built from: device, threads, extra weights folder, snap."""
+    """What the engine Session is built from: device, threads, extra weights folder, snap,
+    placement draws."""
     from .jobs import resolve_weights_dir
 
     prefs = get_preferences(context)
@@ -26,7 +27,8 @@ def session_options(context: bpy.types.Context | None = None) -> dict:
             "threads": (prefs.threads or None) if prefs else None,
             "weights_dir": resolve_weights_dir(prefs.weights_dir if prefs else "",
                                                addon_package()),
-            "snap": bool(prefs.snap_contact) if prefs else True}
+            "snap": bool(prefs.snap_contact) if prefs else True,
+            "vary_placement": bool(prefs.vary_placement) if prefs else True}
 
 
 def _default_n_changed(self, context: bpy.types.Context) -> None:
@@ -65,6 +67,13 @@ class DP_AddonPreferences(bpy.types.AddonPreferences):
                     "voxels of 64) onto it",
         default=True,
     )
+    vary_placement: bpy.props.BoolProperty(  # type: ignore[valid-type]
+        name="Vary Placement",
+        description="Where the selection leaves a part's place open (an airplane's wings low, "
+                    "mid or high), draw each suggestion's place from what the training shapes "
+                    "show instead of always the average one",
+        default=True,
+    )
 
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
@@ -77,6 +86,7 @@ class DP_AddonPreferences(bpy.types.AddonPreferences):
         layout.label(text=f"Looking in: {used or '(shipped weights only)'}", icon="FILE_FOLDER")
         layout.prop(self, "default_n")
         layout.prop(self, "snap_contact")
+        layout.prop(self, "vary_placement")
 
 
 classes = (DP_AddonPreferences,)

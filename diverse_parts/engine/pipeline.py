@@ -6,6 +6,8 @@
     4. sample     candidate part latents z_1..z_m from the part suggestion network (m >= n)
     5. name       each candidate with the label classifier (optional requested label)
     6. place      decode each z to a volume; the localiser predicts (s, t) from it and y
+                  (plus, where the bundle has a placement sampler, one draw of where such a
+                  part may sit around that, for placements the rest of the shape leaves open)
     7. select     drop duplicates / heavy overlaps / floating parts; keep the n most diverse
     8. mesh       the refiner (where the bundle has one) corrects (s, t) from how the placed
                   part meets the 64^3 assembly; the implicit decoder's field, coarse to fine,
@@ -29,6 +31,7 @@ from .contact import ContactField, snap
 from .extract import extract_part_mesh
 from .meshing import MeshingError
 from .models.pcn import prepare_volume
+from .models.placement_sampler import apply_residual
 from .selection import (FilterConfig, FilterStats, overlap_limits, placement_scores,
                         select_diverse)
 from .voxelize import NoVolumeError, VoxelizeError, gather_triangles, voxelize_triangles
@@ -52,6 +55,9 @@ class Models:
     labels: tuple[str, ...]
     assembly_aware: bool
     refiner: torch.nn.Module | None = None  # corrects the assembly-aware head's placements
+    # draws a residual for the head's placement where the rest of the shape leaves it open
+    # (models/placement_sampler.py); None places every candidate where the head says
+    placement_sampler: torch.nn.Module | None = None
     # per label: how far its real parts overlap the rest of their shape (manifest "dataset"
     # "part_overlap"); raises the selection filter's overlap limit for that label
     overlap_limit: dict[str, float] = field(default_factory=dict)
@@ -190,18 +196,27 @@ def sample_candidates(models: Models, model: str, y: torch.Tensor, m: int,
 
 @torch.no_grad()
 def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor,
-                   assembly_vol: torch.Tensor | None = None
+                   assembly_vol: torch.Tensor | None = None,
+                   generator: torch.Generator | None = None
                    ) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor,
                               torch.Tensor]:
     """Labels, label probabilities, (s, t), placed volumes and the voxel reconstructions
     ``[m,1,32,32,32]`` of candidate latents.
 
-    ``assembly_vol [1,1,32,32,32]``: the volume y encodes, for localisers that also see it."""
+    ``assembly_vol [1,1,32,32,32]``: the volume y encodes, for localisers that also see it.
+    With a ``generator`` and a bundle that has a placement sampler, each candidate's placement
+    is one draw around the head's (else the head's own)."""
     probs = torch.softmax(models.classifier(z), dim=1)
     vol = torch.sigmoid(models.autoencoder.decode(z))
     yy = y.expand(len(z), -1)
     asm = None if assembly_vol is None else assembly_vol.expand(len(z), -1, -1, -1, -1)
-    s, t = (models.localizer(vol, yy, asm) if models.assembly_aware else models.localizer(vol))
+    if not models.assembly_aware:
+        s, t = models.localizer(vol)
+    else:
+        hidden, s, t = models.localizer.features(vol, yy, asm)
+        if models.placement_sampler is not None and generator is not None:
+            r = models.placement_sampler.sample(torch.cat([hidden, yy], 1), generator)
+            s, t = apply_residual(s, t, r)
     placed = frames.place_volume(vol, s, t)
     return probs.argmax(1).numpy(), probs.max(1).values.numpy(), s, t, placed, vol
 
@@ -428,7 +443,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     z = sample_candidates(models, model, cond.y, m, gen)                              # 4
     lap("sample", 0.2)
     asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
-    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y, asm_vol)  # 5-6
+    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y, asm_vol,  # 5-6
+                                                           gen)
     if wanted is not None:
         allowed = np.isin(labels, [models.labels.index(lb) for lb in wanted])
     else:

@@ -79,6 +79,7 @@ def load_models(bundle: Path, device: str = "cpu") -> tuple[Models, dict]:
                     classifier=mods["classifier"], psns=psns, labels=labels,
                     assembly_aware=use_aware,
                     refiner=mods.get("refiner") if use_aware else None,
+                    placement_sampler=mods.get("placement_sampler") if use_aware else None,
                     overlap_limit=dict((manifest.get("dataset") or {}).get("part_overlap") or {}))
     prior = mods.get("prior")
     return models, {"manifest": manifest, "prior": prior}
@@ -95,7 +96,7 @@ class Session:
 
     def __init__(self, category: str, weights_dir: str | os.PathLike | None = None,
                  device: str = "cpu", threads: int | None = None,
-                 filters: FilterConfig | None = None):
+                 filters: FilterConfig | None = None, vary_placement: bool = True):
         if threads:
             torch.set_num_threads(int(threads))
         if device == "cuda" and not torch.cuda.is_available():
@@ -106,6 +107,8 @@ class Session:
         self.manifest: dict = extra["manifest"]
         self.prior = extra["prior"]
         self.filters = filters or FilterConfig()
+        if not vary_placement:  # every candidate where the placement head says (no draws)
+            self.models.placement_sampler = None
 
     @property
     def labels(self) -> tuple[str, ...]:

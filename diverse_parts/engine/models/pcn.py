@@ -138,6 +138,12 @@ class Localizer(nn.Module):
                 ) -> tuple[Tensor, Tensor]:
         """``assembly [B,1,res,res,res]``: the assembly volume y encodes (needed only when the
         config has ``assembly_convs``)."""
+        return self.features(vol, y, assembly)[1:]
+
+    def features(self, vol: Tensor, y: Tensor | None = None, assembly: Tensor | None = None
+                 ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(hidden [B, hidden[-1]], s, t)``: the last hidden layer's activations (what the
+        placement sampler reads) and the placement."""
         h = self.convs(vol).flatten(1)
         if self.cfg.assembly_aware:
             if y is None:
@@ -148,8 +154,9 @@ class Localizer(nn.Module):
                     raise ValueError("this localiser also needs the assembly volume")
                 parts.insert(1, self.assembly_convs(assembly).flatten(1))
             h = torch.cat(parts, dim=1)
-        out = self.fc(h)
-        return torch.sigmoid(out[:, 0]), 0.5 * torch.tanh(out[:, 1:])
+        hidden = self.fc[:-1](h)
+        out = self.fc[-1](hidden)
+        return hidden, torch.sigmoid(out[:, 0]), 0.5 * torch.tanh(out[:, 1:])
 
     def place(self, vol: Tensor, y: Tensor | None = None, out_res: int | None = None,
               assembly: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
