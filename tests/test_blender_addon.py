@@ -339,6 +339,11 @@ def test_snap_preference_reaches_the_session(addon):
     off = jobs.get_session("chair", **{**opts, "snap": False})
     assert on is not off and on.filters.snap_voxels > 0 and off.filters.snap_voxels == 0
     assert jobs.get_session("chair", **opts) is on  # cached per option set
+    assert opts["vary_placement"] is True
+    plane = jobs.get_session("airplane", **opts)  # its bundle ships a placement sampler
+    fixed = jobs.get_session("airplane", **{**opts, "vary_placement": False})
+    assert fixed is not plane and fixed.models.placement_sampler is None
+    assert plane.models.placement_sampler is not None  # sessions do not share their models
 
 
 # ---- the job runner: cancel during a real engine call -------------------------------------

@@ -155,3 +155,46 @@ def test_rounds_place_with_the_shipped_refiner(session):
     assert not (before & ~after).any()  # no rule the head kept is broken by a kept correction
     rnd = session.suggest(Assembly([seat()]), n=4, model="cimle", seed=0)
     assert rnd.filter_stats["refined"] + rnd.filter_stats["refine_undone"] >= 4
+
+
+def fuselage() -> PartMesh:
+    v, f = cube(size=1.0)
+    return PartMesh(v * (0.12, 0.9, 0.12), f, name="fuselage")  # long in y: nose to -Y
+
+
+def test_rounds_draw_placements_with_the_shipped_sampler(session):
+    """The airplane bundle ships a placement sampler (the chair's does not: RESULTS, session
+    12): with a round's generator each candidate's placement is one draw around the head's
+    (the same for the same seed), without one it is the head's; the draws stay near the head's,
+    at the spread real parts show (a few hundredths of the shape)."""
+    import torch
+
+    from diverse_parts.engine import pipeline
+    from diverse_parts.engine.models.pcn import prepare_volume
+
+    assert session.models.placement_sampler is None
+    plane = Session("airplane")
+    models = plane.models
+    assert models.placement_sampler is not None
+    cond = pipeline.condition_on(models, Assembly([fuselage()]))
+    z = pipeline.sample_candidates(models, "cimle", cond.y, 16, torch.Generator().manual_seed(0))
+    coarse = prepare_volume(cond.grid)
+    head = pipeline.name_and_place(models, z, cond.y, coarse)
+    a = pipeline.name_and_place(models, z, cond.y, coarse, torch.Generator().manual_seed(3))
+    b = pipeline.name_and_place(models, z, cond.y, coarse, torch.Generator().manual_seed(3))
+    c = pipeline.name_and_place(models, z, cond.y, coarse, torch.Generator().manual_seed(4))
+    assert torch.equal(a[2], b[2]) and torch.equal(a[3], b[3])
+    assert not torch.equal(a[3], head[3]) and not torch.equal(a[3], c[3])
+    assert np.array_equal(a[0], head[0])  # labels do not depend on placement
+    dt = (a[3] - head[3]).abs()
+    assert float(dt.max()) < 0.15 and float(dt.mean()) < 0.05
+    assert float((a[2] / head[2]).log().abs().max()) < 0.5
+    # the same seed gives the same round; without the sampler, the head's placements
+    r1 = plane.suggest(Assembly([fuselage()]), n=2, model="cimle", seed=2)
+    r2 = plane.suggest(Assembly([fuselage()]), n=2, model="cimle", seed=2)
+    assert all(np.array_equal(x.verts, y.verts) for x, y in zip(r1.suggestions, r2.suggestions))
+    fixed = Session("airplane", vary_placement=False)
+    assert fixed.models.placement_sampler is None
+    r3 = fixed.suggest(Assembly([fuselage()]), n=2, model="cimle", seed=2)
+    assert any(not np.allclose(x.translation, y.translation)
+               for x, y in zip(r1.suggestions, r3.suggestions))
