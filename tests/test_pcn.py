@@ -301,6 +301,16 @@ def test_pipeline_pcn_decoder_export_on_toy_data(tmp_path):
     sm = train_sampler(tmp_path, data, tcfg=SamplerTrainConfig(epochs=3, draws=2),
                        progress=False)
     assert np.isfinite(sm["sampler_test_nll"]) and sm["sampler_seconds"] >= 0
+    assert sm["sampler_examples"] == 2 * len(data.train)
+    # from another dataset's parts (all of them, none seen by the head), recorded as such
+    other = train_pcn.prepare_data(_ToyDataset())
+    so = train_sampler(tmp_path, data, tcfg=SamplerTrainConfig(epochs=2, draws=1),
+                       progress=False, fit_data=other, fit_info={"path": "toy"})
+    assert so["sampler_examples"] == other.part32.shape[0]
+    rec = json.loads((tmp_path / "weights" / "placement_sampler.json").read_text())
+    assert rec["extra"]["train"]["fit_data"] == {"path": "toy"}
+    sm = train_sampler(tmp_path, data, tcfg=SamplerTrainConfig(epochs=3, draws=2),
+                       progress=False)
     before = {f: h for f, h in man["files"].items()}
     man2 = export.add_to_bundle(tmp_path, tmp_path / "bundle", "placement_sampler", "sampler")
     assert {f: man2["files"][f] for f in before} == before

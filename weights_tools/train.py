@@ -110,8 +110,8 @@ def dataset_figures(ds) -> dict:
 
 
 def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,
-               epochs_scale: float, data_path: str = "", warm_start: float | None = None
-               ) -> dict:
+               epochs_scale: float, data_path: str = "", warm_start: float | None = None,
+               sampler_data: str | None = None) -> dict:
     """Run ``stages`` in order on a loaded dataset; returns {stage: metrics}."""
     from weights_tools import train_pcn
 
@@ -144,7 +144,21 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
         elif stage == "sampler":
             from weights_tools.train_sampler import train_sampler
 
-            results[stage] = train_sampler(out, data, device, seed, epochs_scale)
+            fit, info = None, None
+            if sampler_data:
+                from weights_tools.dataset import load_dataset
+
+                other = load_dataset(sampler_data)
+                info = {k: v for k, v in dataset_summary(other, sampler_data).items()
+                        if k in ("category", "seed", "hash", "path")}
+                info["n_shapes"] = int(len(other.train_shapes) + len(other.test_shapes))
+                if info.get("category") != (getattr(ds, "meta", {}) or {}).get("category"):
+                    raise SystemExit(f"--sampler-data {sampler_data} is not this category")
+                if info.get("hash") and info["hash"] == (ds.meta or {}).get("hash"):
+                    raise SystemExit("--sampler-data is the training dataset itself")
+                fit = train_pcn.prepare_data(other)
+            results[stage] = train_sampler(out, data, device, seed, epochs_scale,
+                                           fit_data=fit, fit_info=info)
         elif stage == "decoder":
             try:
                 samples = (train_pcn._get(ds, "parts", "sample_points"),
@@ -190,6 +204,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--warm-start", type=float, default=None, metavar="LR_SCALE",
                     help="refiner or decoder stage: go on training the run's trained model for "
                          "another cosine schedule, from LR_SCALE times the base learning rate")
+    ap.add_argument("--sampler-data", default=None, metavar="DIR",
+                    help="sampler stage: learn from this dataset's parts (same category, shapes "
+                         "the placement head never saw) instead of the training split")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     if a.device == "cuda" and not torch.cuda.is_available():
@@ -204,5 +221,5 @@ def main(argv: list[str]) -> int:
         return 2
     stages = list(STAGES) if a.stage == "all" else [a.stage]
     run_stages(Path(a.out), ds, stages, [k for k in a.psn.split(",") if k], a.device, a.seed,
-               a.epochs_scale, a.data, warm_start=a.warm_start)
+               a.epochs_scale, a.data, warm_start=a.warm_start, sampler_data=a.sampler_data)
     return 0

@@ -8,6 +8,11 @@ by the head against all the other parts of their shape and, in further draws, ag
 subsets of them (suggestion rounds see partial assemblies); the target is the residual
 ``(log s, t)`` of the true placement against the head's. The head's features are computed once,
 so the stage takes a minute on 2 cores.
+
+The training parts are the head's own training set, so their residuals understate how far the
+head is off on parts it never saw (3-4 times on the chair: RESULTS, session 12). With
+``--sampler-data DIR`` (another dataset of the same category, e.g. generated with another seed)
+the examples are that dataset's parts instead, which the head has not seen.
 """
 from __future__ import annotations
 
@@ -66,19 +71,24 @@ def sampler_examples(ae, aware, data: PartData, idx: np.ndarray, rng: np.random.
 
 def train_sampler(run_dir: str | Path, data: PartData, device: str = "cpu", seed: int = 0,
                   epochs_scale: float = 1.0, cfg: PlacementSamplerConfig | None = None,
-                  tcfg: SamplerTrainConfig | None = None, progress: bool = True) -> dict:
+                  tcfg: SamplerTrainConfig | None = None, progress: bool = True,
+                  fit_data: PartData | None = None, fit_info: dict | None = None) -> dict:
     """Train and save ``<run>/weights/placement_sampler``; returns test metrics (mean NLL of
     the test parts' residuals against full assemblies, and that of one Gaussian fitted to the
-    training residuals, for scale)."""
+    training residuals, for scale). ``fit_data``: learn from all of that dataset's parts
+    instead of the training split (``fit_info`` describes it in the saved record)."""
     run_dir = Path(run_dir)
     tcfg = tcfg or SamplerTrainConfig()
     epochs = max(1, round(tcfg.epochs * epochs_scale))
     ae, aware = _load_heads(run_dir, device)
     t0 = time.time()
     rng = np.random.default_rng(seed)
-    x, r = sampler_examples(ae, aware, data, data.train, rng, tcfg.draws, tcfg.partial, device)
+    src = fit_data if fit_data is not None else data
+    idx = np.arange(src.part32.shape[0]) if fit_data is not None else data.train
+    x, r = sampler_examples(ae, aware, src, idx, rng, tcfg.draws, tcfg.partial, device)
     xt, rt = sampler_examples(ae, aware, data, data.test, rng, 1, 0.0, device)
-    print(f"[sampler] {len(x)} examples from {len(data.train)} train parts in "
+    print(f"[sampler] {len(x)} examples from {len(idx)} "
+          f"{'parts of the other dataset' if fit_data is not None else 'train parts'} in "
           f"{time.time() - t0:.1f} s", flush=True)
     cfg = cfg or PlacementSamplerConfig(in_dim=x.shape[1])
     torch.manual_seed(seed)
@@ -109,9 +119,10 @@ def train_sampler(run_dir: str | Path, data: PartData, device: str = "cpu", seed
                        ).sum(1).mean())
     metrics = {"sampler_train_nll": round(loss, 3), "sampler_test_nll": round(test_nll, 3),
                "sampler_test_nll_one_gaussian": round(gauss, 3),
-               "sampler_seconds": round(time.time() - t0, 1)}
+               "sampler_seconds": round(time.time() - t0, 1), "sampler_examples": int(len(x))}
     weights.save_module(run_dir / "weights", "placement_sampler", model, cfg,
                         extra={"train": {"train": tcfg.to_dict(), "epochs": epochs,
-                                         "seed": seed}, "metrics": metrics})
+                                         "seed": seed, "fit_data": fit_info},
+                               "metrics": metrics})
     _update_metrics(run_dir, "sampler", metrics)
     return metrics
