@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from diverse_parts.engine import weights
 from diverse_parts.engine.models.config import ConfigBase
@@ -29,12 +30,6 @@ from diverse_parts.engine.models.placement_sampler import PlacementSampler, Plac
 
 from .train_pcn import PartData, _update_metrics, assembly_volumes
 from .train_refiner import _load_heads, reconstructions
-
-try:
-    from tqdm import tqdm
-except ImportError:  # pragma: no cover - tqdm is a pinned dependency
-    def tqdm(x, **_):
-        return x
 
 
 @dataclass
