@@ -192,3 +192,25 @@ def test_label_frequency_counts_training_shapes_only(built):
     assert freq["seat"] == freq["back"] == freq["legs"] == 1.0
     assert freq["arms"] == pytest.approx(sum(i % 2 for i in train) / len(train), abs=1e-4)
     assert dataset_summary(d, "x")["label_frequency"] == freq
+
+
+def test_sampler_data_must_be_another_dataset_of_the_category(built, tmp_path):
+    """``train --stage sampler --sampler-data``: another dataset of the same category is read
+    whole (every part, shapes of both splits); the training dataset itself or another category
+    is refused."""
+    from weights_tools.train import _other_dataset
+
+    a, summary, ds = built
+    b = tmp_path / "b"
+    other = preprocess(SHAPES[:3], "chair", b, samples=1024, seed=4, progress=False)
+    data, info = _other_dataset(str(b), ds)
+    assert info["hash"] == other.hash and info["n_shapes"] == 3
+    assert data.part32.shape[0] == sum(len(s.parts) for s in SHAPES[:3])
+    with pytest.raises(SystemExit, match="training dataset itself"):
+        _other_dataset(str(a), ds)
+    c = tmp_path / "c"
+    plane = Shape("plane", "airplane", [Part("body", *box((-0.2, -1, -0.2), (0.2, 1, 0.2))),
+                                        Part("wings", *box((-1, -0.2, -0.05), (1, 0.2, 0.05)))])
+    preprocess([plane, plane], "airplane", c, samples=256, seed=0, progress=False)
+    with pytest.raises(SystemExit, match="not this category"):
+        _other_dataset(str(c), ds)

@@ -109,6 +109,24 @@ def dataset_figures(ds) -> dict:
     return {"label_frequency": label_frequency(ds), "part_overlap": part_overlap(ds)}
 
 
+def _other_dataset(path: str, ds):
+    """``(PartData, summary)`` of the dataset at ``path``, which must be of ``ds``'s category
+    and not ``ds`` itself (the sampler stage's ``--sampler-data``)."""
+    from weights_tools import train_pcn
+    from weights_tools.dataset import load_dataset
+
+    other = load_dataset(path)
+    info = {k: v for k, v in dataset_summary(other, path).items()
+            if k in ("category", "seed", "hash", "path")}
+    info["n_shapes"] = int(len(other.train_shapes) + len(other.test_shapes))
+    meta = getattr(ds, "meta", {}) or {}
+    if info.get("category") != meta.get("category"):
+        raise SystemExit(f"--sampler-data {path} is not this category")
+    if info.get("hash") and info["hash"] == meta.get("hash"):
+        raise SystemExit("--sampler-data is the training dataset itself")
+    return train_pcn.prepare_data(other), info
+
+
 def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,
                epochs_scale: float, data_path: str = "", warm_start: float | None = None,
                sampler_data: str | None = None) -> dict:
@@ -144,19 +162,7 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
         elif stage == "sampler":
             from weights_tools.train_sampler import train_sampler
 
-            fit, info = None, None
-            if sampler_data:
-                from weights_tools.dataset import load_dataset
-
-                other = load_dataset(sampler_data)
-                info = {k: v for k, v in dataset_summary(other, sampler_data).items()
-                        if k in ("category", "seed", "hash", "path")}
-                info["n_shapes"] = int(len(other.train_shapes) + len(other.test_shapes))
-                if info.get("category") != (getattr(ds, "meta", {}) or {}).get("category"):
-                    raise SystemExit(f"--sampler-data {sampler_data} is not this category")
-                if info.get("hash") and info["hash"] == (ds.meta or {}).get("hash"):
-                    raise SystemExit("--sampler-data is the training dataset itself")
-                fit = train_pcn.prepare_data(other)
+            fit, info = _other_dataset(sampler_data, ds) if sampler_data else (None, None)
             results[stage] = train_sampler(out, data, device, seed, epochs_scale,
                                            fit_data=fit, fit_info=info)
         elif stage == "decoder":
