@@ -25,14 +25,14 @@ def test_sampler_learns_two_modes_where_the_features_leave_the_placement_open():
     model = PlacementSampler(PlacementSamplerConfig(in_dim=8, hidden=32))
     model.set_normalisation(x)
     opt = torch.optim.Adam(model.parameters(), 3e-3)
-    first = float(model.nll(x, r).mean())
+    first = float(model.nll(x, r).mean().detach())
     for _ in range(150):
         for a in range(0, len(x), 250):
             loss = model.nll(x[a:a + 250], r[a:a + 250]).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
-    assert float(model.nll(x, r).mean()) < first - 3.0
+    assert float(model.nll(x, r).mean().detach()) < first - 3.0
     model.eval()
     xo = torch.zeros(400, 8)
     xo[:, 0] = 1.5           # open
