@@ -27,6 +27,25 @@ def _copy_verified(src: Path, dst: Path, name: str) -> None:
     shutil.copy2(src / f"{name}.json", dst / f"{name}.json")
 
 
+def _run_json(run: Path, name: str) -> dict:
+    p = run / name
+    return json.loads(p.read_text()) if p.is_file() else {}
+
+
+def _write_checked_manifest(out: Path, info: dict) -> dict:
+    """Write ``out``'s manifest from ``info``, refuse a bundle over ``MAX_BYTES`` and check that
+    it loads as the add-on will load it; the manifest gains ``bytes``."""
+    man = weights.write_manifest(out, info)
+    total = sum((out / f).stat().st_size for f in man["files"]) + (out / weights.MANIFEST
+                                                                     ).stat().st_size
+    if total > MAX_BYTES:
+        raise weights.WeightsError(f"{out}: bundle is {total / 2**20:.1f} MiB, over "
+                                   f"{MAX_BYTES / 2**20:.0f} MiB")
+    weights.load_bundle(out)  # the bundle must load as the add-on will load it
+    man["bytes"] = total
+    return man
+
+
 def export(run: str | Path, out: str | Path, category: str | None = None,
            require: tuple = REQUIRED) -> dict:
     run, out = Path(run), Path(out)
@@ -42,31 +61,19 @@ def export(run: str | Path, out: str | Path, category: str | None = None,
     for n in names:
         _copy_verified(src, out, n)
 
-    def _j(name):
-        p = run / name
-        return json.loads(p.read_text()) if p.is_file() else {}
-
     metrics = {}
-    for stage_metrics in _j("metrics.json").values():
+    for stage_metrics in _run_json(run, "metrics.json").values():
         metrics.update(stage_metrics)
-    dataset = _j("dataset.json")
+    dataset = _run_json(run, "dataset.json")
     # Ship the placement head that places test parts better (the evaluation's placed IoU).
     aware, geo = metrics.get("placed_iou"), metrics.get("geometry_only_placed_iou")
     head = "geometry_only" if (aware is not None and geo is not None and geo > aware) \
         else "assembly_aware"
     info = {"format": 1, "category": category or dataset.get("category"), "dataset": dataset,
             "dataset_hash": dataset.get("hash"), "labels": dataset.get("labels"),
-            "placement_head": head, "training_seconds": _j("timings.json"),
+            "placement_head": head, "training_seconds": _run_json(run, "timings.json"),
             "metrics": metrics}
-    man = weights.write_manifest(out, info)
-    total = sum((out / f).stat().st_size for f in man["files"]) + (out / weights.MANIFEST
-                                                                     ).stat().st_size
-    if total > MAX_BYTES:
-        raise weights.WeightsError(f"{out}: bundle is {total / 2**20:.1f} MiB, over "
-                                   f"{MAX_BYTES / 2**20:.0f} MiB")
-    weights.load_bundle(out)  # the bundle must load as the add-on will load it
-    man["bytes"] = total
-    return man
+    return _write_checked_manifest(out, info)
 
 
 def unpack(bundle: str | Path, run: str | Path) -> dict:
@@ -97,25 +104,12 @@ def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) ->
     info = json.loads((bundle / weights.MANIFEST).read_text())
     weights.load_bundle(bundle)  # only a bundle that verifies is added to
     _copy_verified(run / "weights", bundle, name)
-
-    def _j(fname):
-        p = run / fname
-        return json.loads(p.read_text()) if p.is_file() else {}
-
-    info.setdefault("metrics", {}).update(_j("metrics.json").get(stage, {}))
-    seconds = _j("timings.json").get(stage)
+    info.setdefault("metrics", {}).update(_run_json(run, "metrics.json").get(stage, {}))
+    seconds = _run_json(run, "timings.json").get(stage)
     if seconds is not None:
         info.setdefault("training_seconds", {})[stage] = seconds
     info = {k: v for k, v in info.items() if k not in ("models", "files", "bytes")}
-    man = weights.write_manifest(bundle, info)
-    total = sum((bundle / f).stat().st_size for f in man["files"]) + (
-        bundle / weights.MANIFEST).stat().st_size
-    if total > MAX_BYTES:
-        raise weights.WeightsError(f"{bundle}: bundle is {total / 2**20:.1f} MiB, over "
-                                   f"{MAX_BYTES / 2**20:.0f} MiB")
-    weights.load_bundle(bundle)
-    man["bytes"] = total
-    return man
+    return _write_checked_manifest(bundle, info)
 
 
 def main(argv: list[str]) -> int:

@@ -10,9 +10,10 @@ y, and gives a K-component diagonal Gaussian mixture over the head's residual
 ``(log s, tx, ty, tz)`` (the true placement minus the head's), learned on parts against full
 and partial assemblies: the training split's, or better those of a dataset the head never saw
 (``train --stage sampler --sampler-data``), since the head fits its own training parts more
-closely than new ones and a sampler learned there draws too narrowly. Suggestion rounds add one draw to the head's placement before the
-filters score it and the refiner corrects it against the assembly; where the rest of the shape
-fixes the placement, the mixture is narrow and the draw changes little.
+closely than new ones and a sampler learned there draws too narrowly. Suggestion rounds add
+one draw to the head's placement before the filters score it and the refiner corrects it
+against the assembly; where the rest of the shape fixes the placement, the mixture is narrow
+and the draw changes little.
 """
 from __future__ import annotations
 
