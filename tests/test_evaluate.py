@@ -201,6 +201,17 @@ def test_latent_gan_moves_toward_training_latents():
     assert ((g - gan.center).abs() <= gan.halfwidth + 1e-5).all()
 
 
+def test_seed_spread_is_the_mean_and_sample_sd_of_each_figure():
+    runs = [{"cov_pct": c, "mmd_e3": 1.0, "jsd_e2": 2.0 * c, "nna_pct": 50.0}
+            for c in (52.0, 55.0, 58.0)]
+    s = E.seed_spread(runs)
+    assert s["offsets"] == [0, E.SEED_STRIDE, 2 * E.SEED_STRIDE]
+    assert s["cov_pct"]["values"] == [52.0, 55.0, 58.0]
+    assert s["cov_pct"]["mean"] == pytest.approx(55.0) and s["cov_pct"]["sd"] == pytest.approx(3.0)
+    assert s["mmd_e3"]["sd"] == 0.0 and s["jsd_e2"]["mean"] == pytest.approx(110.0)
+    assert E.seed_spread(runs[:1])["cov_pct"]["sd"] == 0.0
+
+
 def test_report_replaces_only_its_section(tmp_path):
     path = tmp_path / "RESULTS.md"
     path.write_text("# Results\n\nkeep me\n\n<!-- eval:chair:begin -->\nold\n"
@@ -269,17 +280,27 @@ def test_cli_on_three_shapes(tmp_path):
     assert not trained and info["dataset_hash"] == ds3.meta["hash"]
     _, info, trained = E.get_shape_ae(ds3, "chair", False, 1.0, tmp_path / "baselines")
     assert trained and info["budget_seconds"] == 1.0
-    # one process or two: every round's seed is its shape's rank, so the figures are the same
+    # one process or two: every round's seed is its shape's rank, so the figures are the same;
+    # a second seed set plays other rounds and leaves the main table as it was
     out1 = tmp_path / "one.json"
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out1), "--n", "3", "--psn", "cimle", "--workers", "1",
                  "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
-                 "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines")])
+                 "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines"),
+                 "--synthesis-seeds", "2"])
     assert rc == 0
     r1 = json.loads(out1.read_text())
     assert r["details"]["workers"] > 1 and r1["details"]["workers"] == 1
     for key in ("diversity", "counts", "synthesis"):
         assert r1[key]["cimle"] == r[key]["cimle"]
+    spread = r1["details"]["synthesis"]["cimle"]["seeds"]
+    assert spread["offsets"] == [0, E.SEED_STRIDE]
+    assert spread["cov_pct"]["values"][0] == r["synthesis"]["cimle"]["cov"]
+    mmd = spread["mmd_e3"]["values"]
+    assert mmd[0] == r["synthesis"]["cimle"]["mmd"] and mmd[1] != mmd[0]
+    assert "--synthesis-seeds 2" in r1["details"]["command"]
+    report = R.render_section("chair", r1["details"])
+    assert "2 sets of round seeds" in report and "over 2 seed sets" in report
     # --update-manifest refuses data the bundle was not trained on, and changes nothing
     before = (bundle / "manifest.json").read_bytes()
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),

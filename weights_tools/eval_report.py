@@ -71,9 +71,13 @@ def check_targets(r: dict) -> list[str]:
     if psn_syn:
         best = max(psn_syn, key=lambda k: (psn_syn[k]["cov_pct"], -psn_syn[k]["jsd_e2"]))
         b = psn_syn[best]
+        spread = b.get("seeds", {}).get("cov_pct")
+        beside = "" if not spread else (
+            f"; over {len(spread['values'])} seed sets {spread['mean']:.1f} +- "
+            f"{spread['sd']:.1f} %")
         out.append(f"- COV >= {TARGET_COV:.0f} % for the best PSN: "
                    f"{'met' if b['cov_pct'] >= TARGET_COV else 'MISSED'} "
-                   f"({best}: {b['cov_pct']:.0f} %)")
+                   f"({best}: {b['cov_pct']:.0f} %{beside})")
         ae = syn.get("imnet_baseline", {}).get("jsd_e2")
         out.append("- JSD below the whole-shape baseline's for the best PSN: " + (
             "not measured (no whole-shape baseline)" if ae is None else
@@ -162,6 +166,21 @@ def render_section(category: str, r: dict) -> str:
                      f"{_f(v.get('jsd_e2'), '.3f')} | {_f(v.get('nna_pct'), '.0f')} | "
                      f"{_f(v.get('novelty_mean_nn_e3'), '.3f')} | {_f(v.get('copy_pct'), '.0f')}"
                      f" | {' / '.join(map(str, p)) + tag if p else '-'} |")
+        spread = {k: v["seeds"] for k, v in syn.items() if "seeds" in v}
+        if spread:
+            k0 = next(iter(spread.values()))
+            L += ["", f"The same synthesis played with {len(k0['offsets'])} sets of round seeds "
+                  "(the k-th shape's rounds seeded k + offset; offsets "
+                  f"{', '.join(map(str, k0['offsets']))}; the first is the table above): mean "
+                  "+- sample standard deviation, and the values.", "",
+                  "| method | COV % | MMD x10^3 | JSD x10^2 | 1-NNA % | COV values |",
+                  "|---|---|---|---|---|---|"]
+            for k, v in spread.items():
+                cells = [f"{v[key]['mean']:{fmt}} +- {v[key]['sd']:{fmt}}" for key, fmt in
+                         (("cov_pct", ".1f"), ("mmd_e3", ".3f"), ("jsd_e2", ".3f"),
+                          ("nna_pct", ".1f"))]
+                vals = ", ".join(f"{x:.0f}" for x in v["cov_pct"]["values"])
+                L.append(f"| {k} | {' | '.join(cells)} | {vals} |")
         ae = syn.get("imnet_baseline", {}).get("training")
         if ae:
             latent = ("then an IM-NET-style latent GAN (WGAN-GP; MLP generator and critic) "

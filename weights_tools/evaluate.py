@@ -340,12 +340,13 @@ def ground_truth_rounds(ds, shapes: np.ndarray, bank: PartBank) -> list[dict]:
 # ---- 3. shape synthesis -----------------------------------------------------------------------
 
 def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
-                 ranks: Sequence[int] | None = None) -> list[np.ndarray | None]:
+                 ranks: Sequence[int] | None = None, offset: int = 0
+                 ) -> list[np.ndarray | None]:
     """Point sets of synthesized shapes (None where synthesis failed); the k-th has the k-th
-    test shape's part count and seed k (``ranks``, default 0..)."""
+    test shape's part count and seed k + ``offset`` (``ranks``, default 0..)."""
     out: list[np.ndarray | None] = []
     for k, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
-        k = int(k)
+        k = int(k) + int(offset)
         n_parts = len(ds.parts_of_shape(int(sh)))
         try:
             leaf = session.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn)[0]
@@ -404,6 +405,23 @@ class SynthContext:
     copy_threshold: float
     test_nn: np.ndarray
     nna_ref: np.ndarray | None = None
+
+
+SEED_STRIDE = 1000  # round seeds of the j-th extra synthesis run: k + 1000 j (k: the shape's rank)
+SPREAD_KEYS = ("cov_pct", "mmd_e3", "jsd_e2", "nna_pct")
+
+
+def seed_spread(runs: list[dict]) -> dict:
+    """Synthesis figures of the same method over several round-seed sets (the first is the
+    main run): the values, their mean and sample standard deviation, per figure. COV over 100
+    shapes moves by several points from one seed set to the next, so a one-point difference
+    from a single run is not a measured one."""
+    out: dict = {"offsets": [SEED_STRIDE * j for j in range(len(runs))]}
+    for key in SPREAD_KEYS:
+        v = np.array([float(r[key]) for r in runs])
+        out[key] = {"values": v.tolist(), "mean": float(v.mean()),
+                    "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+    return out
 
 
 def synth_context(ds, test_shapes: np.ndarray, seed: int = 0) -> SynthContext:
@@ -616,9 +634,10 @@ def _worker_rounds(psn: str, ranks: list[int], shapes: list[int]) -> list[dict]:
     return psn_rounds(w["session"], w["ds"], np.asarray(shapes), psn, w["bank"], ranks)
 
 
-def _worker_synth(psn: str, ranks: list[int], shapes: list[int]) -> list[np.ndarray | None]:
+def _worker_synth(psn: str, ranks: list[int], shapes: list[int], offset: int = 0
+                  ) -> list[np.ndarray | None]:
     w = _WORKER
-    return synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks)
+    return synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks, offset)
 
 
 class Workers:
@@ -633,17 +652,19 @@ class Workers:
                 n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
                 initargs=(args.category, str(args.weights), str(args.data), bank, ROUND_THREADS))
 
-    def _split(self, fn: Callable, local: Callable, psn: str, shapes: np.ndarray) -> list:
+    def _split(self, fn: Callable, local: Callable, psn: str, shapes: np.ndarray,
+               *extra) -> list:
         if self.pool is None:
             before = torch.get_num_threads()
             torch.set_num_threads(ROUND_THREADS)
             try:
-                return local(self.session, self.ds, shapes, psn)
+                return local(self.session, self.ds, shapes, psn, None, *extra)
             finally:
                 torch.set_num_threads(before)
         ranks = list(range(len(shapes)))
         chunks = [c for c in (ranks[w::self.n] for w in range(self.n)) if c]
-        futs = [self.pool.submit(fn, psn, c, [int(shapes[r]) for r in c]) for c in chunks]
+        futs = [self.pool.submit(fn, psn, c, [int(shapes[r]) for r in c], *extra)
+                for c in chunks]
         out: list = [None] * len(shapes)
         for c, f in zip(chunks, futs):
             for r, v in zip(c, f.result()):
@@ -652,10 +673,11 @@ class Workers:
 
     def rounds(self, psn: str, shapes: np.ndarray) -> list[dict]:
         return self._split(_worker_rounds,
-                           lambda se, ds, sh, p: psn_rounds(se, ds, sh, p, self.bank), psn, shapes)
+                           lambda se, ds, sh, p, _: psn_rounds(se, ds, sh, p, self.bank), psn,
+                           shapes)
 
-    def synth(self, psn: str, shapes: np.ndarray) -> list[np.ndarray | None]:
-        return self._split(_worker_synth, synth_shapes, psn, shapes)
+    def synth(self, psn: str, shapes: np.ndarray, offset: int = 0) -> list[np.ndarray | None]:
+        return self._split(_worker_synth, synth_shapes, psn, shapes, offset)
 
     def close(self) -> None:
         if self.pool is not None:
@@ -777,6 +799,13 @@ def synthesis_section(st: RunState) -> dict:
         gen, failed = stack_synthesized(st.workers.synth(psn, st.shapes))
         syn[psn] = {**score_synthesis(gen, ctx), "failed": failed}
         st.lap(f"synthesis_{psn}", t0)
+        if args.synthesis_seeds > 1:
+            t0 = time.perf_counter()
+            syn[psn]["seeds"] = seed_spread(
+                [syn[psn]] + [score_synthesis(stack_synthesized(st.workers.synth(
+                    psn, st.shapes, SEED_STRIDE * j))[0], ctx)
+                    for j in range(1, args.synthesis_seeds)])
+            st.lap(f"synthesis_{psn}_seeds", t0)
     t0 = time.perf_counter()
     syn["retrieval"] = score_synthesis(synth_retrieval(st.retr, ds, st.shapes), ctx)
     st.lap("synthesis_retrieval", t0)
@@ -834,6 +863,8 @@ def command_line(args) -> str:
         parts.append(f"--psn {p}")
     if args.sections != DEFAULT_SECTIONS:
         parts.append(f"--sections {args.sections}")
+    if getattr(args, "synthesis_seeds", 1) > 1:
+        parts.append(f"--synthesis-seeds {args.synthesis_seeds}")
     if args.train_baselines:
         parts.append("--train-baselines")
     if args.baseline_seconds != BASELINE_SECONDS:
@@ -869,6 +900,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--baseline-dir", help="where the trained whole-shape baseline is cached "
                    "(default runs/<category>/baselines)")
     p.add_argument("--retrieval-pairs-per-shape", type=int, default=None)
+    p.add_argument("--synthesis-seeds", type=int, default=1, metavar="K",
+                   help="play each PSN's synthesis K times, round seeds offset by "
+                   f"{SEED_STRIDE} each time, and report each figure's mean and spread (the "
+                   "main table stays the first run's)")
     p.add_argument("--workers", type=int, default=default_workers(),
                    help="processes playing the suggestion rounds (default: the CPU count, at "
                    "most 4; 1 plays them in this process)")
