@@ -169,7 +169,10 @@ def render_section(category: str, r: dict) -> str:
         spread = {k: v["seeds"] for k, v in syn.items() if "seeds" in v}
         if spread:
             k0 = next(iter(spread.values()))
-            L += ["", f"The same synthesis played with {len(k0['offsets'])} sets of round seeds "
+            L += [""]
+            if r.get("seeds_command"):  # a run of its own, on the same bundle and data
+                L += [f"Regenerate: `{r['seeds_command']}`.", ""]
+            L += [f"The same synthesis played with {len(k0['offsets'])} sets of round seeds "
                   "(the k-th shape's rounds seeded k + offset; offsets "
                   f"{', '.join(map(str, k0['offsets']))}; the first is the table above): mean "
                   "+- sample standard deviation, and the values.", "",
