@@ -301,6 +301,14 @@ def test_cli_on_three_shapes(tmp_path):
     assert "--synthesis-seeds 2" in r1["details"]["command"]
     report = R.render_section("chair", r1["details"])
     assert "2 sets of round seeds" in report and "over 2 seed sets" in report
+    # the COV verdict reads the seed sets' mean where they were played
+    syn = r1["details"]["synthesis"]["cimle"]
+    syn["cov_pct"], syn["seeds"]["cov_pct"]["mean"] = 60.0, 50.0
+    assert "COV >= 55 % for the best PSN: MISSED (cimle: 60 %" in "\n".join(
+        R.check_targets(r1["details"]))
+    syn["cov_pct"], syn["seeds"]["cov_pct"]["mean"] = 50.0, 56.0
+    assert "COV >= 55 % for the best PSN: met (cimle: 50 %" in "\n".join(
+        R.check_targets(r1["details"]))
     # --update-manifest refuses data the bundle was not trained on, and changes nothing
     before = (bundle / "manifest.json").read_bytes()
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),

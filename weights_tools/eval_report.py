@@ -71,12 +71,15 @@ def check_targets(r: dict) -> list[str]:
     if psn_syn:
         best = max(psn_syn, key=lambda k: (psn_syn[k]["cov_pct"], -psn_syn[k]["jsd_e2"]))
         b = psn_syn[best]
+        # Judged on the mean over seed sets where they were played: one set's COV moves by
+        # several points, and the first set is the one earlier choices were read on.
         spread = b.get("seeds", {}).get("cov_pct")
+        cov = b["cov_pct"] if not spread else spread["mean"]
         beside = "" if not spread else (
-            f"; over {len(spread['values'])} seed sets {spread['mean']:.1f} +- "
-            f"{spread['sd']:.1f} %")
+            f"; mean over {len(spread['values'])} seed sets {spread['mean']:.1f} +- "
+            f"{spread['sd']:.1f} %, the verdict's figure")
         out.append(f"- COV >= {TARGET_COV:.0f} % for the best PSN: "
-                   f"{'met' if b['cov_pct'] >= TARGET_COV else 'MISSED'} "
+                   f"{'met' if cov >= TARGET_COV else 'MISSED'} "
                    f"({best}: {b['cov_pct']:.0f} %{beside})")
         ae = syn.get("imnet_baseline", {}).get("jsd_e2")
         out.append("- JSD below the whole-shape baseline's for the best PSN: " + (
