@@ -447,6 +447,22 @@ def test_warm_started_stage_time_adds_to_its_earlier_time(tmp_path):
     assert json.loads((tmp_path / "timings.json").read_text())["refiner"] == 2.0
 
 
+def test_which_stage_runs_add_to_the_recorded_time(tmp_path):
+    from weights_tools.train import adds_to_earlier_time
+
+    assert adds_to_earlier_time(tmp_path, "decoder", 0.3)
+    assert not adds_to_earlier_time(tmp_path, "decoder", None)
+    assert not adds_to_earlier_time(tmp_path, "pcn", 0.3)
+    # a second reconstruction schedule goes on from the first one's decoder
+    assert not adds_to_earlier_time(tmp_path, "reconstruction", None)
+    (tmp_path / "weights").mkdir()
+    rec = tmp_path / "weights" / "pcn.json"
+    rec.write_text(json.dumps({"extra": {"train": {}}}))
+    assert not adds_to_earlier_time(tmp_path, "reconstruction", None)
+    rec.write_text(json.dumps({"extra": {"reconstruction": {"epochs": 20}}}))
+    assert adds_to_earlier_time(tmp_path, "reconstruction", None)
+
+
 def test_reconstruction_stage_keeps_the_encoder_and_improves_the_decoder(tmp_path):
     """The reconstruction stage trains the PCN's voxel decoder alone: every latent (hence the
     PSNs' and the prior's inputs) stays bit-identical, the training loss falls, placement is

@@ -47,6 +47,19 @@ def _record_timing(out: Path, stage: str, seconds: float, add: bool = False) -> 
     p.write_text(json.dumps(t, indent=2, sort_keys=True))
 
 
+def adds_to_earlier_time(out: Path, stage: str, warm_start: float | None) -> bool:
+    """Whether this run of ``stage`` goes on from earlier training of the same model, so that
+    its time adds to the recorded one: a warm-started refiner or decoder, or a reconstruction
+    schedule on a PCN that has had one (read before the stage runs)."""
+    if stage in ("refiner", "decoder"):
+        return warm_start is not None
+    if stage == "reconstruction":
+        p = Path(out) / "weights" / "pcn.json"
+        return p.is_file() and "reconstruction" in (
+            json.loads(p.read_text()).get("extra") or {})
+    return False
+
+
 def dataset_summary(ds, path: str) -> dict:
     meta = dict(getattr(ds, "meta", {}) or {})
     keep = ("category", "labels", "resolution", "seed", "source", "hash", "label_counts",
@@ -140,6 +153,7 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
     for stage in stages:
         seed_everything(seed)
         t0 = time.time()
+        add_time = adds_to_earlier_time(out, stage, warm_start)
         if stage in ("pcn", "decoder", "placement", "refiner", "reconstruction", "sampler") \
                 and data is None:
             t1 = time.time()
@@ -190,8 +204,7 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             results[stage] = train_prior(out, ds, device)
         else:
             raise ValueError(f"unknown stage {stage}")
-        _record_timing(out, stage, time.time() - t0,
-                       add=stage in ("refiner", "decoder") and warm_start is not None)
+        _record_timing(out, stage, time.time() - t0, add=add_time)
         print(f"[{stage}] done in {time.time() - t0:.1f} s: {results[stage]}")
     return results
 
