@@ -101,5 +101,8 @@ def test_set_metrics_and_novelty():
     m, mats = M.set_metrics(ref, ref, nna_points=64)
     assert m.cov == 1.0 and m.mmd == pytest.approx(0, abs=1e-6) and m.jsd == pytest.approx(0)
     assert m.scaled()["cov_pct"] == 100.0
+    # 57 of 100 is 57 %, exactly (0.57 * 100 is 56.99999999999999 in floating point)
+    assert M.SetMetrics(cov=0.57, mmd=0.0, jsd=0.0, nna=0.29).scaled()["cov_pct"] == 57.0
+    assert M.SetMetrics(cov=0.57, mmd=0.0, jsd=0.0, nna=0.29).scaled()["nna_pct"] == 29.0
     nov = M.novelty(mats["gen_ref"], threshold=1e-4)
     assert nov.copy_fraction == 1.0 and np.array_equal(nov.nearest_index, np.arange(8))

@@ -233,9 +233,11 @@ class SetMetrics:
     nna: float      # fraction
 
     def scaled(self) -> dict:
-        """The paper's units: COV %, MMD x 10^3, JSD x 10^2, 1-NNA %."""
-        return {"cov_pct": 100 * self.cov, "mmd_e3": 1e3 * self.mmd, "jsd_e2": 1e2 * self.jsd,
-                "nna_pct": 100 * self.nna}
+        """The paper's units: COV %, MMD x 10^3, JSD x 10^2, 1-NNA %. The percentages are
+        rounded to 9 decimals, so that 57 of 100 reads 57.0 and not 56.99999999999999 (a mean
+        of such figures is compared with a target)."""
+        return {"cov_pct": round(100 * self.cov, 9), "mmd_e3": 1e3 * self.mmd,
+                "jsd_e2": 1e2 * self.jsd, "nna_pct": round(100 * self.nna, 9)}
 
 
 def set_metrics(gen, ref, d_rr_nna: np.ndarray | None = None, nna_points: int = 512,
