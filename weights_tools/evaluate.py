@@ -658,7 +658,7 @@ class Workers:
             before = torch.get_num_threads()
             torch.set_num_threads(ROUND_THREADS)
             try:
-                return local(self.session, self.ds, shapes, psn, None, *extra)
+                return local(self.session, self.ds, shapes, psn, *extra)
             finally:
                 torch.set_num_threads(before)
         ranks = list(range(len(shapes)))
@@ -673,11 +673,12 @@ class Workers:
 
     def rounds(self, psn: str, shapes: np.ndarray) -> list[dict]:
         return self._split(_worker_rounds,
-                           lambda se, ds, sh, p, _: psn_rounds(se, ds, sh, p, self.bank), psn,
-                           shapes)
+                           lambda se, ds, sh, p: psn_rounds(se, ds, sh, p, self.bank), psn, shapes)
 
     def synth(self, psn: str, shapes: np.ndarray, offset: int = 0) -> list[np.ndarray | None]:
-        return self._split(_worker_synth, synth_shapes, psn, shapes, offset)
+        return self._split(_worker_synth,
+                           lambda se, ds, sh, p, off: synth_shapes(se, ds, sh, p, offset=off),
+                           psn, shapes, offset)
 
     def close(self) -> None:
         if self.pool is not None:
