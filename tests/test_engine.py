@@ -198,3 +198,16 @@ def test_rounds_draw_placements_with_the_shipped_sampler(session):
     r3 = fixed.suggest(Assembly([fuselage()]), n=2, model="cimle", seed=2)
     assert any(not np.allclose(x.translation, y.translation)
                for x, y in zip(r1.suggestions, r3.suggestions))
+
+
+def test_an_asked_label_is_never_swapped_for_another(session):
+    """A round asked for a label hands back only parts of that label: a rare one draws more
+    candidate batches (MDN names ~1 in 16 seat-conditioned candidates arms), and a label the
+    model never offers is a clear error, not a back or legs in its place."""
+    from diverse_parts.engine.pipeline import NoPartError
+
+    rnd = session.suggest(Assembly([seat()]), n=8, model="mdn", seed=0, label="arms")
+    assert rnd.suggestions and {s.label for s in rnd.suggestions} == {"arms"}
+    assert rnd.filter_stats["candidates"] > 8 * 4  # the first batch alone held too few arms
+    with pytest.raises(NoPartError, match="offered no back part"):
+        session.suggest(Assembly([seat()]), n=4, model="cgan", seed=0, label="back")

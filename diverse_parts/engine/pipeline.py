@@ -409,6 +409,19 @@ def classify_parts(models: Models, assembly: Assembly, tris: list[np.ndarray],
     return labels
 
 
+# How many more candidate batches a round draws when too few candidates carry the label asked.
+EXTRA_LABEL_BATCHES = 3
+
+
+class NoPartError(AssemblyError):
+    """No candidate of a round carries the label asked for."""
+
+
+def _count_labels(models: Models, batches: list[tuple], wanted: tuple[str, ...]) -> int:
+    ids = [models.labels.index(lb) for lb in wanted]
+    return int(sum(np.isin(b[1], ids).sum() for b in batches))
+
+
 def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             label: str | Sequence[str] | None = None, resolution: int = 64,
             filters: FilterConfig | None = None, oversample: int = 4,
@@ -440,13 +453,28 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     # Candidates are cheap until meshed (one batched 32^3 decode): a small n still gets enough
     # to find parts that touch the assembly.
     m = max(n * oversample, n + 24)
-    z = sample_candidates(models, model, cond.y, m, gen)                              # 4
-    lap("sample", 0.2)
     asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
-    labels, label_prob, s, t, placed, vox = name_and_place(models, z, cond.y, asm_vol,  # 5-6
-                                                           gen)
+    batches = []
+    for _ in range(1 + (EXTRA_LABEL_BATCHES if wanted is not None else 0)):
+        z = sample_candidates(models, model, cond.y, m, gen)                          # 4
+        lap("sample", 0.2)
+        batches.append((z, *name_and_place(models, z, cond.y, asm_vol, gen)))         # 5-6
+        lap("place", 0.25)
+        if wanted is None or _count_labels(models, batches, wanted) >= n:
+            break
+    # A requested label is a promise: candidates of other labels are never handed back, so a
+    # rare label draws more batches before the round gives up on it.
+    z, labels, label_prob, s, t, placed, vox = (
+        batches[0] if len(batches) == 1 else
+        [np.concatenate(c) if isinstance(c[0], np.ndarray) else torch.cat(c)
+         for c in zip(*batches)])
+    m = len(z)
     if wanted is not None:
         allowed = np.isin(labels, [models.labels.index(lb) for lb in wanted])
+        if not allowed.any():
+            raise NoPartError(f"the {model} model offered no {' or '.join(wanted)} part "
+                              f"for this assembly in {m} candidates; try another seed or "
+                              f"model")
     else:
         # A second seat or body is rarely wanted: prefer labels the assembly lacks.
         missing = [models.labels.index(lb) for lb in models.labels
@@ -467,6 +495,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     # voxel decoder did not.
     ranking, stats = select_diverse(z.numpy(), m, scores, filters, allowed=allowed,
                                     existing=existing)                                # 7
+    if wanted is not None:
+        ranking = [i for i in ranking if allowed[i]]
     passing = stats.kept
     stats.kept = stats.fallback = 0
     lap("place", 0.3)

@@ -242,9 +242,13 @@ class Session:
                         grown.append(leaf)
                         continue
                 asm = Assembly([p.as_part() for p in leaf.parts], frame)
-                rnd = pipeline.suggest_round(self.models, asm, branching, model, step_seed,
-                                             label=label, resolution=resolution,
-                                             filters=self.filters)
+                try:
+                    rnd = pipeline.suggest_round(self.models, asm, branching, model, step_seed,
+                                                 label=label, resolution=resolution,
+                                                 filters=self.filters)
+                except pipeline.NoPartError:  # no candidate offered a planned label
+                    grown.append(leaf)
+                    continue
                 # A part whose label the shape already has (a second set of legs) means no
                 # candidate offered what it lacks: the shape is complete (3-part chairs exist).
                 new = [sug for sug in rnd.suggestions if sug.label not in present]
