@@ -201,6 +201,20 @@ def test_missing_category_is_reported(addon, monkeypatch, tmp_path):
         bpy.ops.diverse_parts.suggest()
 
 
+@needs_shipped
+def test_a_part_type_the_model_never_offers_is_reported(addon):
+    """Asked for backs, the shipped chair cGAN (collapsed onto legs for a bare seat) offers
+    none: the step says so and hands back no legs in their place, and nothing is created."""
+    settings = addon.diverse_parts
+    settings.category, settings.model, settings.count = "chair", "cgan", 4
+    settings.part_type = "back"
+    _select(_box("Seat", size=(0.9, 0.84, 0.14)))
+    with pytest.raises(RuntimeError, match="offered no back part"):
+        bpy.ops.diverse_parts.suggest()
+    assert not _suggestions() and dp_scene.read_round(addon) is None
+    assert bpy.data.collections.get(dp_scene.ASSEMBLY) is None
+
+
 def test_replacing_the_only_part_is_reported(addon):
     seat = _box("Seat")
     _select(seat)
