@@ -279,7 +279,7 @@ def test_cli_on_three_shapes(tmp_path):
     _, info, trained = E.get_shape_ae(ds3, "chair", False, 5.0, tmp_path / "baselines")
     assert not trained and info["dataset_hash"] == ds3.meta["hash"]
     _, info, trained = E.get_shape_ae(ds3, "chair", False, 1.0, tmp_path / "baselines")
-    assert trained and info["budget_seconds"] == 1.0
+    assert trained and info["budget_seconds"] == 1.0 and info["budget_clock"] == B.BUDGET_CLOCK
     # one process or two: every round's seed is its shape's rank, so the figures are the same;
     # a second seed set plays other rounds and leaves the main table as it was
     out1 = tmp_path / "one.json"
@@ -331,3 +331,16 @@ def test_update_manifest_writes_the_dataset_summary_before_the_rounds_read_it(ds
     old = {"dataset": {"label_frequency": fresh["label_frequency"]}}
     assert E.dataset_summary_stale(SimpleNamespace(manifest=old), figures)
     assert fresh["part_overlap"] and all(0 <= v <= 1 for v in fresh["part_overlap"].values())
+
+
+def test_the_baseline_budget_counts_cpu_time_not_waiting():
+    """A loaded machine must not shorten the whole-shape baseline's training: its budget clock
+    stands still while the process waits, and runs while it computes."""
+    import time
+
+    c0, w0 = B.cpu_clock(), time.perf_counter()
+    time.sleep(0.3)
+    assert time.perf_counter() - w0 >= 0.3 and B.cpu_clock() - c0 < 0.1
+    c0 = B.cpu_clock()
+    x = sum(i * i for i in range(3_000_000))  # pure Python: one thread busy
+    assert x > 0 and B.cpu_clock() - c0 > 0.0

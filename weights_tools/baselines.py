@@ -9,7 +9,7 @@
     whole shapes (union of the placed part grids, 2x2x2-pooled; a conv decoder, not IM-NET's
     implicit decoder) plus a latent GAN (``LatentGAN``, as IM-NET / Achlioptas et al.'s l-GAN):
     MLP generator and critic trained with WGAN-GP on the frozen AE's training-set latents, after
-    the AE, within the same wall-clock budget. Samples are generated latents, decoded and meshed
+    the AE, within the same CPU budget (``cpu_clock``). Samples are generated latents, decoded and meshed
     by marching cubes.
 (c) The training set itself is a reference row (no code here: evaluate samples training shapes).
 
@@ -161,11 +161,23 @@ class LatentGAN(nn.Module):
         return self.center + self.halfwidth * self.generate(noise)
 
 
+# What a baseline's time budget counts: this process's CPU time per torch thread. On free cores
+# it runs about as fast as the wall clock; on a loaded machine (an evaluation beside training)
+# it slows with the CPU the training gets, so the budget buys the same compute either way
+# (a wall-clock budget gave one guitar baseline 11 epochs where free cores gave 34).
+BUDGET_CLOCK = "process CPU time per torch thread"
+
+
+def cpu_clock() -> float:
+    """Seconds on ``BUDGET_CLOCK``."""
+    return time.process_time() / max(1, torch.get_num_threads())
+
+
 def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int = 0,
                      batch: int = 64, lr: float = 5e-4, n_critic: int = 5, gp_weight: float = 10.0,
                      max_steps: int | None = None, log=print) -> dict:
-    """WGAN-GP (Gulrajani et al.) on the latents ``z`` (fixed: the AE is frozen) for a wall-clock
-    budget, and at most ``max_steps`` generator steps if given; at least one generator step.
+    """WGAN-GP (Gulrajani et al.) on the latents ``z`` (fixed: the AE is frozen) for a CPU
+    budget (``cpu_clock`` seconds), and at most ``max_steps`` generator steps if given; at least one generator step.
     Real batches are drawn with replacement, so a dataset smaller than ``batch`` is fine. Sets
     ``gan``'s range from ``z`` first."""
     gan.set_range(z)
@@ -185,9 +197,9 @@ def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int 
         w = gan.critic(real).mean() - gan.critic(fake).mean()
         return -w + gp_weight * ((grad.norm(dim=1) - 1) ** 2).mean(), w
 
-    t0, steps, critic_steps = time.perf_counter(), 0, 0
+    t0, c0, steps, critic_steps = time.perf_counter(), cpu_clock(), 0, 0
     first = last = w_est = float("nan")
-    while steps == 0 or (time.perf_counter() - t0 < seconds
+    while steps == 0 or (cpu_clock() - c0 < seconds
                          and (max_steps is None or steps < max_steps)):
         for _ in range(n_critic):
             lc, w = critic_loss()
@@ -213,7 +225,8 @@ def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int 
     gan.eval()
     return {"gan_lr": lr, "gan_batch": batch, "gan_n_critic": n_critic, "gan_gp_weight": gp_weight,
             "gan_steps": steps, "gan_critic_steps": critic_steps,
-            "gan_seconds": time.perf_counter() - t0, "gan_critic_loss_first": first,
+            "gan_seconds": time.perf_counter() - t0, "gan_cpu_seconds": cpu_clock() - c0,
+            "gan_critic_loss_first": first,
             "gan_critic_loss_last": last, "gan_wasserstein_estimate": w_est}
 
 
@@ -269,7 +282,7 @@ def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: 
                    ) -> tuple[ShapeAE, dict]:
     """Train the AE for ``(1 - gan_fraction) * seconds`` (whole epochs, at least one), then the
     latent GAN on the frozen AE's training latents for ``gan_fraction * seconds`` (at least one
-    generator step)."""
+    generator step); seconds on ``cpu_clock``."""
     torch.manual_seed(seed)
     model = ShapeAE(cfg)
     vols = shape_volumes(dataset, dataset.train_shapes, model.cfg.res)
@@ -277,8 +290,9 @@ def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: 
     opt = torch.optim.Adam(ae_params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     t_all = t0 = time.perf_counter()
+    c0 = cpu_clock()
     epochs, loss = 0, float("nan")
-    while epochs == 0 or time.perf_counter() - t0 < (1 - gan_fraction) * seconds:
+    while epochs == 0 or cpu_clock() - c0 < (1 - gan_fraction) * seconds:
         perm = torch.randperm(len(vols), generator=gen)
         total = 0.0
         for i in range(0, len(vols), batch):
@@ -312,7 +326,7 @@ def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: 
         f"latents: MLP generator {c.noise_dim}-d noise -> {c.gan_hidden} -> {c.gan_hidden} -> "
         f"{c.latent_dim} (tanh, scaled to the latents' per-dim range), MLP critic "
         f"{c.latent_dim} -> {c.gan_hidden} -> {c.gan_hidden} -> 1")
-    info = {"epochs": epochs, "ae_seconds": ae_seconds, **gan_info,
+    info = {"epochs": epochs, "ae_seconds": ae_seconds, "budget_clock": BUDGET_CLOCK, **gan_info,
             "seconds": time.perf_counter() - t_all, "gan_fraction": gan_fraction,
             "train_bce": loss, "train_iou": float(iou.mean()), "shapes": int(len(vols)),
             "seed": seed, "latent_model": latent_model}

@@ -597,7 +597,8 @@ def get_shape_ae(ds, category: str, retrain: bool, seconds: float, directory: Pa
         except engine_weights.WeightsError as exc:
             log(f"no usable cached whole-shape baseline ({exc})")
         else:
-            if info.get("dataset_hash") == want and info.get("budget_seconds") == seconds:
+            if (info.get("dataset_hash") == want and info.get("budget_seconds") == seconds
+                    and info.get("budget_clock") == B.BUDGET_CLOCK):
                 return model, info, False
             log("the cached whole-shape baseline was trained on other data or budget")
     log(f"training the whole-shape AE baseline for {seconds:.0f} s")
@@ -894,7 +895,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--train-baselines", action="store_true",
                    help="retrain the whole-shape baseline even when one trained on this dataset "
                    "with this budget is cached")
-    p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS)
+    p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS,
+                   help="the whole-shape baseline's training budget, in seconds of this "
+                   "process's CPU time per torch thread (about wall-clock seconds on free cores)")
     p.add_argument("--update-manifest", action="store_true",
                    help="write the models section's figures (when it runs) and the training "
                    "split's label frequencies into the bundle's manifest")
