@@ -333,10 +333,16 @@ def test_update_manifest_writes_the_dataset_summary_before_the_rounds_read_it(ds
     assert fresh["part_overlap"] and all(0 <= v <= 1 for v in fresh["part_overlap"].values())
 
 
-def test_the_baseline_budget_counts_cpu_time_not_waiting():
+def test_the_baseline_budget_counts_cpu_time_not_waiting(ds):
     """A loaded machine must not shorten the whole-shape baseline's training: its budget clock
-    stands still while the process waits, and runs while it computes."""
+    stands still while the process waits, and runs while it computes; training runs on one
+    torch thread (no spinning threads on the clock) and gives the caller's threads back."""
     import time
+
+    torch.set_num_threads(2)
+    _, info = B.train_shape_ae(ds, seconds=0.5, cfg=SMALL_AE, log=lambda m: None)
+    assert torch.get_num_threads() == 2 and info["budget_clock"] == B.BUDGET_CLOCK
+    assert info["gan_cpu_seconds"] >= 0.5 * 0.3
 
     c0, w0 = B.cpu_clock(), time.perf_counter()
     time.sleep(0.3)

@@ -161,16 +161,16 @@ class LatentGAN(nn.Module):
         return self.center + self.halfwidth * self.generate(noise)
 
 
-# What a baseline's time budget counts: this process's CPU time per torch thread. On free cores
-# it runs about as fast as the wall clock; on a loaded machine (an evaluation beside training)
-# it slows with the CPU the training gets, so the budget buys the same compute either way
-# (a wall-clock budget gave one guitar baseline 11 epochs where free cores gave 34).
-BUDGET_CLOCK = "process CPU time per torch thread"
+# What a baseline's time budget counts: CPU seconds of the one core it trains on (one torch
+# thread, so no thread spins while waiting and CPU time is work done). A wall-clock budget
+# gave one guitar baseline 11 epochs beside training runs where free cores gave 34; CPU time
+# over two threads still lost a third of its epochs to threads spinning for a busy core.
+BUDGET_CLOCK = "process CPU time, one torch thread"
 
 
 def cpu_clock() -> float:
     """Seconds on ``BUDGET_CLOCK``."""
-    return time.process_time() / max(1, torch.get_num_threads())
+    return time.process_time()
 
 
 def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int = 0,
@@ -282,7 +282,17 @@ def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: 
                    ) -> tuple[ShapeAE, dict]:
     """Train the AE for ``(1 - gan_fraction) * seconds`` (whole epochs, at least one), then the
     latent GAN on the frozen AE's training latents for ``gan_fraction * seconds`` (at least one
-    generator step); seconds on ``cpu_clock``."""
+    generator step); seconds on ``cpu_clock``, with torch on one thread meanwhile."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train_shape_ae(dataset, seconds, seed, batch, lr, cfg, gan_fraction, log)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_shape_ae(dataset, seconds: float, seed: int, batch: int, lr: float,
+                    cfg: ShapeAEConfig | None, gan_fraction: float, log) -> tuple[ShapeAE, dict]:
     torch.manual_seed(seed)
     model = ShapeAE(cfg)
     vols = shape_volumes(dataset, dataset.train_shapes, model.cfg.res)

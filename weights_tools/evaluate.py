@@ -70,7 +70,9 @@ MAX_OVERLAP = 0.10          # positioning: at most 10 % of the part's volume ins
 BOX_TOLERANCE = 1.0 / GRID  # positioning: one shape voxel outside [-0.5, 0.5]^3 is tolerated
 MISPLACED_T = 0.05          # placement check: translation error > 5 % of the shape extent (1)
 MISPLACED_S = 0.15          # placement check: scale error > 15 %
-BASELINE_SECONDS = 180.0
+# The whole-shape baseline's budget: 6 CPU minutes on one core, what 3 minutes on both of this
+# machine's cores gave it before the budget counted CPU time (see baselines.BUDGET_CLOCK).
+BASELINE_SECONDS = 360.0
 DEFAULT_SECTIONS = "diversity,synthesis,placement"
 PQ_FAILS = ("pq_detached", "pq_overlap", "pq_outside")
 KD_WORKERS = 2              # threads per KD-tree query for the 2048-point COV/MMD matrix
@@ -896,8 +898,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    help="retrain the whole-shape baseline even when one trained on this dataset "
                    "with this budget is cached")
     p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS,
-                   help="the whole-shape baseline's training budget, in seconds of this "
-                   "process's CPU time per torch thread (about wall-clock seconds on free cores)")
+                   help="the whole-shape baseline's training budget, in CPU seconds of the one "
+                   "core it trains on (about wall-clock seconds on a free core)")
     p.add_argument("--update-manifest", action="store_true",
                    help="write the models section's figures (when it runs) and the training "
                    "split's label frequencies into the bundle's manifest")
