@@ -9,8 +9,8 @@
     whole shapes (union of the placed part grids, 2x2x2-pooled; a conv decoder, not IM-NET's
     implicit decoder) plus a latent GAN (``LatentGAN``, as IM-NET / Achlioptas et al.'s l-GAN):
     MLP generator and critic trained with WGAN-GP on the frozen AE's training-set latents, after
-    the AE, within the same CPU budget (``cpu_clock``). Samples are generated latents, decoded and meshed
-    by marching cubes.
+    the AE, within the same CPU budget (``cpu_clock``). Samples are generated latents, decoded
+    and meshed by marching cubes.
 (c) The training set itself is a reference row (no code here: evaluate samples training shapes).
 
 Baseline weights are cached under ``runs/<category>/baselines/`` as safetensors + a JSON record
@@ -177,8 +177,8 @@ def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int 
                      batch: int = 64, lr: float = 5e-4, n_critic: int = 5, gp_weight: float = 10.0,
                      max_steps: int | None = None, log=print) -> dict:
     """WGAN-GP (Gulrajani et al.) on the latents ``z`` (fixed: the AE is frozen) for a CPU
-    budget (``cpu_clock`` seconds), and at most ``max_steps`` generator steps if given; at least one generator step.
-    Real batches are drawn with replacement, so a dataset smaller than ``batch`` is fine. Sets
+    budget (``cpu_clock`` seconds), and at most ``max_steps`` generator steps if given; at least
+    one generator step. Real batches are drawn with replacement, so a dataset smaller than ``batch`` is fine. Sets
     ``gan``'s range from ``z`` first."""
     gan.set_range(z)
     real_all = gan.normalise(z.detach())

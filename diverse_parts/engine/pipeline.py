@@ -417,11 +417,6 @@ class NoPartError(AssemblyError):
     """No candidate of a round carries the label asked for."""
 
 
-def _count_labels(models: Models, batches: list[tuple], wanted: tuple[str, ...]) -> int:
-    ids = [models.labels.index(lb) for lb in wanted]
-    return int(sum(np.isin(b[1], ids).sum() for b in batches))
-
-
 def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             label: str | Sequence[str] | None = None, resolution: int = 64,
             filters: FilterConfig | None = None, oversample: int = 4,
@@ -454,13 +449,14 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     # to find parts that touch the assembly.
     m = max(n * oversample, n + 24)
     asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
+    wanted_ids = None if wanted is None else [models.labels.index(lb) for lb in wanted]
     batches = []
     for _ in range(1 + (EXTRA_LABEL_BATCHES if wanted is not None else 0)):
         z = sample_candidates(models, model, cond.y, m, gen)                          # 4
         lap("sample", 0.2)
         batches.append((z, *name_and_place(models, z, cond.y, asm_vol, gen)))         # 5-6
         lap("place", 0.25)
-        if wanted is None or _count_labels(models, batches, wanted) >= n:
+        if wanted is None or sum(int(np.isin(b[1], wanted_ids).sum()) for b in batches) >= n:
             break
     # A requested label is a promise: candidates of other labels are never handed back, so a
     # rare label draws more batches before the round gives up on it.
@@ -470,7 +466,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
          for c in zip(*batches)])
     m = len(z)
     if wanted is not None:
-        allowed = np.isin(labels, [models.labels.index(lb) for lb in wanted])
+        allowed = np.isin(labels, wanted_ids)
         if not allowed.any():
             raise NoPartError(f"the {model} model offered no {' or '.join(wanted)} part "
                               f"for this assembly in {m} candidates; try another seed or "
