@@ -339,9 +339,9 @@ def test_the_baseline_budget_counts_cpu_time_not_waiting(ds):
     torch thread (no spinning threads on the clock) and gives the caller's threads back."""
     import time
 
-    torch.set_num_threads(2)
-    _, info = B.train_shape_ae(ds, seconds=0.5, cfg=SMALL_AE, log=lambda m: None)
-    assert torch.get_num_threads() == 2 and info["budget_clock"] == B.BUDGET_CLOCK
+    with B.torch_threads(2):
+        _, info = B.train_shape_ae(ds, seconds=0.5, cfg=SMALL_AE, log=lambda m: None)
+        assert torch.get_num_threads() == 2 and info["budget_clock"] == B.BUDGET_CLOCK
     assert info["gan_cpu_seconds"] >= 0.5 * 0.3
 
     c0, w0 = B.cpu_clock(), time.perf_counter()

@@ -21,8 +21,10 @@ from __future__ import annotations
 import json
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -173,13 +175,24 @@ def cpu_clock() -> float:
     return time.process_time()
 
 
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """torch on ``n`` threads meanwhile (a context or a decorator); the caller's count after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int = 0,
                      batch: int = 64, lr: float = 5e-4, n_critic: int = 5, gp_weight: float = 10.0,
                      max_steps: int | None = None, log=print) -> dict:
     """WGAN-GP (Gulrajani et al.) on the latents ``z`` (fixed: the AE is frozen) for a CPU
     budget (``cpu_clock`` seconds), and at most ``max_steps`` generator steps if given; at least
-    one generator step. Real batches are drawn with replacement, so a dataset smaller than ``batch`` is fine. Sets
-    ``gan``'s range from ``z`` first."""
+    one generator step. Real batches are drawn with replacement, so a dataset smaller than
+    ``batch`` is fine. Sets ``gan``'s range from ``z`` first."""
     gan.set_range(z)
     real_all = gan.normalise(z.detach())
     gen = torch.Generator().manual_seed(seed + 1)
@@ -277,22 +290,13 @@ def shape_volumes(dataset, shapes: np.ndarray, res: int = 32) -> torch.Tensor:
     return torch.cat(out)
 
 
+@torch_threads(1)
 def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: float = 1e-3,
                    cfg: ShapeAEConfig | None = None, gan_fraction: float = 0.3, log=print
                    ) -> tuple[ShapeAE, dict]:
     """Train the AE for ``(1 - gan_fraction) * seconds`` (whole epochs, at least one), then the
     latent GAN on the frozen AE's training latents for ``gan_fraction * seconds`` (at least one
     generator step); seconds on ``cpu_clock``, with torch on one thread meanwhile."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _train_shape_ae(dataset, seconds, seed, batch, lr, cfg, gan_fraction, log)
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _train_shape_ae(dataset, seconds: float, seed: int, batch: int, lr: float,
-                    cfg: ShapeAEConfig | None, gan_fraction: float, log) -> tuple[ShapeAE, dict]:
     torch.manual_seed(seed)
     model = ShapeAE(cfg)
     vols = shape_volumes(dataset, dataset.train_shapes, model.cfg.res)

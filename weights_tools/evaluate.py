@@ -658,12 +658,8 @@ class Workers:
     def _split(self, fn: Callable, local: Callable, psn: str, shapes: np.ndarray,
                *extra) -> list:
         if self.pool is None:
-            before = torch.get_num_threads()
-            torch.set_num_threads(ROUND_THREADS)
-            try:
+            with B.torch_threads(ROUND_THREADS):
                 return local(self.session, self.ds, shapes, psn, *extra)
-            finally:
-                torch.set_num_threads(before)
         ranks = list(range(len(shapes)))
         chunks = [c for c in (ranks[w::self.n] for w in range(self.n)) if c]
         futs = [self.pool.submit(fn, psn, c, [int(shapes[r]) for r in c], *extra)
