@@ -329,8 +329,9 @@ def test_pipeline_pcn_decoder_export_on_toy_data(tmp_path):
 
 
 def test_refine_placement_trains_only_the_heads(tmp_path):
-    """The placement stage starts from the pcn checkpoint, changes the localisers and nothing
-    of the autoencoder (its reconstruction IoU is unchanged), and resumes to the same result."""
+    """The placement stage starts from the run's weights (no pcn checkpoint needed, as in an
+    unpacked bundle), changes the localisers and nothing of the autoencoder (its reconstruction
+    IoU is unchanged), resumes to the same result, and a further run trains on top."""
     from diverse_parts.engine import weights
     from diverse_parts.engine.models.config import PCNTrainConfig
     from weights_tools import train_pcn
@@ -345,6 +346,7 @@ def test_refine_placement_trains_only_the_heads(tmp_path):
     w = tmp_path / "weights"
     before = {n: (w / f"{n}.safetensors").read_bytes()
               for n in ("pcn", "localizer", "localizer_geometry_only")}
+    (tmp_path / "ckpt" / "pcn.pt").unlink()
     r = train_pcn.refine_placement(tmp_path, data, epochs=2, lr_factor=0.5, progress=False)
     assert (w / "pcn.safetensors").read_bytes() == before["pcn"]
     assert (w / "localizer.safetensors").read_bytes() != before["localizer"]
@@ -356,6 +358,11 @@ def test_refine_placement_trains_only_the_heads(tmp_path):
     assert [e["epoch"] for e in logged] == [0, 1, 2, 2] and "test" in logged[-1]
     assert train_pcn.refine_placement(tmp_path, data, epochs=2, lr_factor=0.5,
                                       progress=False) == r
+    trained = (w / "localizer.safetensors").read_bytes()
+    train_pcn.refine_placement(tmp_path, data, epochs=1, lr_factor=0.5, progress=False)
+    assert (w / "localizer.safetensors").read_bytes() != trained
+    history = json.loads((w / "localizer.json").read_text())["extra"]["placement"]["history"]
+    assert history["epochs"] == 2
 
 
 def test_refiner_stage_on_toy_data(tmp_path):
@@ -461,6 +468,12 @@ def test_which_stage_runs_add_to_the_recorded_time(tmp_path):
     assert not adds_to_earlier_time(tmp_path, "reconstruction", None)
     rec.write_text(json.dumps({"extra": {"reconstruction": {"epochs": 20}}}))
     assert adds_to_earlier_time(tmp_path, "reconstruction", None)
+    # likewise a placement schedule on heads that have had one
+    loc = tmp_path / "weights" / "localizer.json"
+    loc.write_text(json.dumps({"extra": {"train": {}}}))
+    assert not adds_to_earlier_time(tmp_path, "placement", None)
+    loc.write_text(json.dumps({"extra": {"placement": {"epochs": 10}}}))
+    assert adds_to_earlier_time(tmp_path, "placement", None)
 
 
 def test_reconstruction_stage_keeps_the_encoder_and_improves_the_decoder(tmp_path):

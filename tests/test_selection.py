@@ -80,6 +80,21 @@ def test_placement_scores_measure_overlap_and_contact():
     assert list(sc.contact) == [True, True, False]
 
 
+def test_a_candidate_within_the_snaps_reach_is_not_floating():
+    """A gap of two voxels at 32^3 is four at 64^3, which the mesh snap closes: such a
+    candidate touches for the filters while the snap is on, and floats with the snap off."""
+    asm = np.zeros((12, 12, 12), bool)
+    asm[:4] = True
+    placed = np.zeros((2, 12, 12, 12))
+    placed[0, 6:8] = 1.0   # gap of two voxels (4, 5)
+    placed[1, 7:9] = 1.0   # gap of three
+    assert FilterConfig().contact_reach() == 3
+    assert list(placement_scores(placed, asm, FilterConfig()).contact) == [True, False]
+    off = FilterConfig(snap_voxels=0)
+    assert off.contact_reach() == 1
+    assert list(placement_scores(placed, asm, off).contact) == [False, False]
+
+
 def test_fallback_prefers_the_wanted_label_over_placement():
     rng = np.random.default_rng(1)
     z = rng.random((6, 8))

@@ -53,10 +53,9 @@ def adds_to_earlier_time(out: Path, stage: str, warm_start: float | None) -> boo
     schedule on a PCN that has had one (read before the stage runs)."""
     if stage in ("refiner", "decoder"):
         return warm_start is not None
-    if stage == "reconstruction":
-        p = Path(out) / "weights" / "pcn.json"
-        return p.is_file() and "reconstruction" in (
-            json.loads(p.read_text()).get("extra") or {})
+    if stage in ("reconstruction", "placement"):
+        p = Path(out) / "weights" / ("pcn.json" if stage == "reconstruction" else "localizer.json")
+        return p.is_file() and stage in (json.loads(p.read_text()).get("extra") or {})
     return False
 
 
@@ -164,7 +163,8 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             results[stage] = train_pcn.train_pcn(out, data, device, seed, epochs_scale)
         elif stage == "placement":
             results[stage] = train_pcn.refine_placement(
-                out, data, device, seed, epochs=max(1, round(10 * epochs_scale)))
+                out, data, device, seed, epochs=max(1, round(10 * epochs_scale)),
+                **({} if warm_start is None else {"lr_factor": warm_start}))
         elif stage == "reconstruction":
             results[stage] = train_pcn.refine_reconstruction(
                 out, data, device, seed, epochs=max(1, round(20 * epochs_scale)))
@@ -222,7 +222,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--warm-start", type=float, default=None, metavar="LR_SCALE",
                     help="refiner or decoder stage: go on training the run's trained model for "
-                         "another cosine schedule, from LR_SCALE times the base learning rate")
+                         "another cosine schedule, from LR_SCALE times the base learning rate; "
+                         "placement stage: its rate (default 0.1 of the PCN's)")
     ap.add_argument("--sampler-data", default=None, metavar="DIR",
                     help="sampler stage: learn from this dataset's parts (same category, shapes "
                          "the placement head never saw) instead of the training split")

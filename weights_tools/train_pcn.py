@@ -519,36 +519,44 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
 # ----------------------------------------------------------------------------- placement stage
 def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", seed: int = 0,
                      epochs: int = 10, lr_factor: float = 0.1, progress: bool = True) -> dict:
-    """Localiser-only epochs on a trained PCN stage (its checkpoint), at ``lr_factor`` of the
-    PCN learning rate, cosine to zero. The PCN stage's own localiser-only phase restarts at the
-    full rate and leaves the heads noisy (measured on chairs at 3x epochs: translation error
-    0.0164 when the joint phase ends, 0.026 two epochs into the restart, 0.0172 at its end).
-    The autoencoder is untouched, so the decoder and PSN stages need not be re-run."""
+    """Localiser-only epochs on the run's trained (or unpacked) ``weights/``: the autoencoder
+    as it is now and both heads, at ``lr_factor`` of the PCN learning rate, cosine to zero.
+    The PCN stage's own localiser-only phase restarts at the full rate and leaves the heads
+    noisy (measured on chairs at 3x epochs: translation error 0.0164 when the joint phase
+    ends, 0.026 two epochs into the restart, 0.0172 at its end). The autoencoder is untouched,
+    so the decoder and PSN stages need not be re-run; the refiner and the sampler read the
+    head, so they should.
+
+    Why the weights and not the pcn checkpoint: a reconstruction stage changes the voxel
+    decoder whose output the heads place, and only the weights hold that decoder."""
     run_dir = Path(run_dir)
-    src = run_dir / "ckpt" / "pcn.pt"
-    if not src.is_file():
-        raise SystemExit(f"{src}: run the pcn stage first")
-    pcn_state = torch.load(src, weights_only=True, map_location="cpu")
-    full_cfg = json.loads(pcn_state["config"])
-    ae_cfg = AutoencoderConfig.from_dict(full_cfg["ae"])
-    loc_cfg = LocalizerConfig.from_dict(full_cfg["loc"])
+    wdir = run_dir / "weights"
+    if not (wdir / "pcn.safetensors").is_file() or not (wdir / "localizer.safetensors").is_file():
+        raise SystemExit(f"{wdir}: run the pcn stage first (or unpack a bundle there)")
+    rec = json.loads((wdir / "pcn.json").read_text())
+    loc_rec = json.loads((wdir / "localizer.json").read_text())
+    full_cfg = (rec.get("extra") or {}).get("train") or (loc_rec.get("extra") or {})["train"]
     tcfg = PCNTrainConfig.from_dict(full_cfg["train"])
-    geo_cfg, aw_cfg = _head_configs(loc_cfg)
     torch.manual_seed(seed)
-    ae, loc_geo, loc_aw = (PartAutoencoder(ae_cfg).to(device), Localizer(geo_cfg).to(device),
-                           Localizer(aw_cfg).to(device))
-    ae.load_state_dict(pcn_state["ae"])
+    ae = weights.load_module(wdir, "pcn", PartAutoencoder, AutoencoderConfig, device=device)
+    loc_aw = weights.load_module(wdir, "localizer", Localizer, LocalizerConfig, device=device)
+    loc_geo = weights.load_module(wdir, "localizer_geometry_only", Localizer, LocalizerConfig,
+                                  device=device)
     opts = {"geo": torch.optim.Adam(loc_geo.parameters(), tcfg.lr_loc * lr_factor),
             "aw": torch.optim.Adam(loc_aw.parameters(), tcfg.lr_loc * lr_factor)}
-    stage_cfg = {"pcn": full_cfg, "pcn_epoch": int(pcn_state["epoch"]), "epochs": epochs,
-                 "lr_factor": lr_factor, "seed": seed}
+    stage_cfg = {"pcn_sha256": rec["sha256"], "from_sha256": loc_rec["sha256"],
+                 "epochs": epochs, "lr_factor": lr_factor, "seed": seed}
+    done = (loc_rec.get("extra") or {}).get("placement")
+    rerun = done and {**stage_cfg, **{k: done[k] for k in ("from_sha256", "history") if k in done}}
+    if rerun and _load_ckpt(run_dir / "ckpt" / "placement.pt", rerun, quiet=True):
+        stage_cfg = rerun  # a re-run of this stage: resume it
+    elif done:
+        stage_cfg["history"] = done  # another schedule on top of an earlier one
     ckpt_path = run_dir / "ckpt" / "placement.pt"
     start = _resume(_load_ckpt(ckpt_path, stage_cfg), {"geo": loc_geo, "aw": loc_aw}, opts,
                     "placement", epochs)
     log = JsonlLog(run_dir / "logs" / "placement.jsonl")
-    if start == 0:  # fresh: the heads as the pcn stage left them
-        loc_geo.load_state_dict(pcn_state["geo"])
-        loc_aw.load_state_dict(pcn_state["aw"])
+    if start == 0:
         log.write(epoch=0, test=evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device))
     for epoch in range(start, epochs):
         t0 = time.time()
@@ -578,10 +586,9 @@ def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", s
                                **{"opt_" + k: o.state_dict() for k, o in opts.items()}})
     metrics = evaluate_pcn(ae, loc_aw, loc_geo, data, data.test, device)
     log.write(epoch=epochs, test=metrics)
-    wdir = run_dir / "weights"
     extra = {"train": full_cfg, "placement": stage_cfg}
-    weights.save_module(wdir, "localizer", loc_aw.cpu(), aw_cfg, extra)
-    weights.save_module(wdir, "localizer_geometry_only", loc_geo.cpu(), geo_cfg, extra)
+    weights.save_module(wdir, "localizer", loc_aw.cpu(), loc_aw.cfg, extra)
+    weights.save_module(wdir, "localizer_geometry_only", loc_geo.cpu(), loc_geo.cfg, extra)
     _update_metrics(run_dir, "pcn", metrics)
     return metrics
 

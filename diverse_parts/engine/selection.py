@@ -6,6 +6,7 @@ by farthest-point selection in latent space. Each filter's firing count is repor
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,6 +17,7 @@ from scipy import ndimage
 class FilterConfig:
     max_overlap: float = 0.15      # fraction of the part's volume inside the assembly
     contact_voxels: int = 1        # at 32^3: the part must come this close to the assembly
+    # (or within the snap's reach, see contact_reach)
     min_latent_distance: float = 0.05  # per-dimension RMS distance below which two are duplicates
     # The voxel decoder is soft on thin parts (legs, slats): count a cell from this probability.
     occupancy: float = 0.3
@@ -23,6 +25,14 @@ class FilterConfig:
     # assembly is moved onto it, if it then overlaps by at most snap_overlap. 0 disables.
     snap_voxels: float = 4.0
     snap_overlap: float = 0.10
+
+    def contact_reach(self) -> int:
+        """How far (dilation steps at 32^3) a candidate counts as touching: ``contact_voxels``
+        (1: adjacent), plus the empty voxels the mesh snap closes (``snap_voxels`` at 64^3 is
+        half as many at 32^3). Why: a candidate the snap would move onto the assembly is not
+        floating, and dropping it left automated rounds with no legs that pass (chairs: 11 of
+        71 parts fell back)."""
+        return self.contact_voxels + math.ceil(self.snap_voxels / 2)
 
 
 @dataclass
@@ -71,7 +81,7 @@ def placement_scores(placed: np.ndarray, assembly: np.ndarray, cfg: FilterConfig
     inside = (occ & assembly[None]).reshape(len(occ), -1).sum(1)
     overlap = np.where(vol > 0, inside / np.maximum(vol, 1), 0.0)
     if assembly.any():
-        near = ndimage.binary_dilation(assembly, iterations=cfg.contact_voxels)
+        near = ndimage.binary_dilation(assembly, iterations=cfg.contact_reach())
         contact = (occ & near[None]).reshape(len(occ), -1).any(1)
     else:
         contact = np.ones(len(occ), dtype=bool)  # nothing to touch yet

@@ -14,6 +14,7 @@ WING_TYPES = ("straight", "swept", "delta")
 TAIL_TYPES = ("conventional", "t_tail", "v_tail")
 MIN_THICKNESS = 0.035  # of the airplane's extent (span or length): 2.2 voxels at 64^3
 ENGINE_LAYOUTS = ("under2", "under4", "rear2")
+WING_MOUNTS = {"straight": "high", "swept": "low", "delta": "mid"}
 
 
 class _Body:
@@ -77,7 +78,12 @@ def generate(rng: np.random.Generator) -> tuple[list[Part], dict]:
     tan_sw = np.tan(np.radians(sweep))
     dihedral = float(rng.uniform(-3, 7))
     tan_dh = np.tan(np.radians(dihedral))
-    mount = ("low", "mid", "high")[rng.integers(3)]
+    rng.integers(3)  # was an independent mount; drawn still so that every later draw stays
+    # Where the wing sits on the fuselage goes with its planform, as on real aircraft
+    # (straight-wing turboprops and freighters high, swept airliners low, deltas mid). Drawn
+    # independently, it was the one placement the rest of the shape could not tell: without
+    # under-wing engines a placement head could only put every wing at mid height.
+    mount = WING_MOUNTS[wing_type]
     z_m = {"low": -0.55, "mid": 0.0, "high": 0.55}[mount] * R * body.h
     if wing_type == "delta":
         y_le = L / 2 - body.tail * 0.5 - c_root
