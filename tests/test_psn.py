@@ -188,3 +188,8 @@ def test_train_psn_pipeline_and_resume(tmp_path):
     assert res["train_pairs"] == 2 * 9 + 2 * 28 and res["test_pairs"] == 9 + 28
     again = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, configs=cfgs)
     assert again["cimle"]["skipped"] and again["cimle"]["min_of_k_dist"] == res["cimle"]["min_of_k_dist"]
+    # a PSN saved from other codes (another encoder, or a regenerated dataset) is trained again
+    other = lambda v: torch.sigmoid(v.flatten(1) @ (2 * w))  # noqa: E731
+    redo = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=other, configs=cfgs)
+    assert not redo["cimle"].get("skipped")
+    assert redo["cimle"]["codes_sha256"] != res["cimle"]["codes_sha256"]

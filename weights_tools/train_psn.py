@@ -8,6 +8,7 @@ Losses go to ``run_dir/logs/psn_<kind>.jsonl`` (one JSON line per epoch).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -44,6 +45,7 @@ def load_encoder(run_dir: Path, device: str = "cpu", names: tuple[str, ...] = ("
     def encode(vol: torch.Tensor) -> torch.Tensor:
         return ae.encode(vol.to(device))
 
+    encode.cache_key = json.loads((wdir / f"{name}.json").read_text())["sha256"]
     return encode
 
 
@@ -68,7 +70,10 @@ def encode_dataset(dataset, encode: Encode, seed: int, cache: Path | None = None
                    max_pairs_per_shape: int | None = None) -> dict:
     """Codes of every part (z) and of every train/test pair's assembly (y)."""
     train, test = (make_pairs(dataset, s, seed, max_pairs_per_shape) for s in ("train", "test"))
-    key = f"{getattr(dataset, 'meta', {}).get('hash', '')}:{seed}:{max_pairs_per_shape}"
+    # the codes depend on the encoder too: cache only those of an encoder that names itself
+    enc_key = getattr(encode, "cache_key", None)
+    cache = cache if enc_key else None
+    key = f"{getattr(dataset, 'meta', {}).get('hash', '')}:{seed}:{max_pairs_per_shape}:{enc_key}"
     if cache is not None and cache.is_file():
         from safetensors import safe_open
         from safetensors.torch import load_file
@@ -249,12 +254,19 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
     z_tr = zp[torch.as_tensor(codes["train"].target_part)].to(dev)
     y_te = codes["y_test"]
     z_te = zp[torch.as_tensor(codes["test"].target_part)]
+    # What the PSNs learn from: a saved one is kept only if it learned from these very codes.
+    # Why: an unpacked bundle's PSNs, or a run's whose dataset was regenerated (placements that
+    # moved change every assembly code), would otherwise be kept without a word.
+    codes_sha = hashlib.sha256(y_tr.cpu().numpy().tobytes() + z_tr.cpu().numpy().tobytes()
+                               ).hexdigest()
     for i, kind in enumerate(kinds):
         name = f"psn_{kind}"
         if not overwrite and (wdir / f"{name}.json").is_file() and (wdir / f"{name}.safetensors").is_file():
             rec = json.loads((wdir / f"{name}.json").read_text())
-            results[kind] = {**rec.get("extra", {}), "skipped": True}
-            continue
+            if rec.get("extra", {}).get("codes_sha256") == codes_sha:
+                results[kind] = {**rec.get("extra", {}), "skipped": True}
+                continue
+            print(f"[psn] {name}: saved from other training codes; training it again")
         cfg = make_config(kind, **(configs or {}).get(kind, {}))
         model = make_psn(kind, cfg).to(dev)
         # fixed step budget: fewer epochs over a larger pair set (see PSNConfig.ref_pairs)
@@ -267,7 +279,8 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         t2 = time.perf_counter()
         metrics = psn_metrics(model, y_te, z_te, seed=seed)
         metrics["sample_s"] = time.perf_counter() - t2
-        info = {"train_s": train_s, "epochs": epochs, "pairs": int(y_tr.shape[0]), **metrics}
+        info = {"train_s": train_s, "epochs": epochs, "pairs": int(y_tr.shape[0]), **metrics,
+                "codes_sha256": codes_sha}
         weights.save_module(wdir, name, model, cfg, extra=info)
         results[kind] = info
     if classifier:
