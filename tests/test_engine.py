@@ -102,9 +102,13 @@ def test_initial_parts_and_synthesis(session):
     parts = session.initial_parts(3, seed=0, label="seat")
     assert [p.label for p in parts] == ["seat"] * 3
     shapes = session.synthesize(iterations=2, branching=2, seed=0)
-    assert len(shapes) == 4
+    # Each round branches into up to 2 shapes: a round asked for a label hands back only parts
+    # of it, fewer when the model offers fewer (with the shipped chair, one second-round branch
+    # finds a single legs candidate in 104), so the tree has 3 or 4 leaves, all different.
+    assert 3 <= len(shapes) <= 4
     assert all(len(s.parts) == 3 for s in shapes)
-    assert len({s.path for s in shapes}) == 4
+    assert len({s.path for s in shapes}) == len(shapes)
+    assert {s.path[0] for s in shapes} == {0, 1}  # the first round branched in two
     # the label plan: every training chair has a seat, a back and legs, so a 3-part chair is
     # those (without it, a round could add arms to a chair with no legs)
     assert session.manifest["dataset"]["label_frequency"]["legs"] == 1.0
