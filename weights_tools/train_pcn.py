@@ -516,6 +516,18 @@ def train_pcn(run_dir: str | Path, data: PartData, device: str = "cpu", seed: in
     return metrics
 
 
+def _schedule(ckpt_path: Path, stage_cfg: dict, done: dict | None) -> dict:
+    """The config of a schedule on top of trained weights, given the record ``done`` of the
+    one that made them (None: none did): a re-run of that schedule (its checkpoint matches,
+    so it resumes), or a new one on top of it (that record kept as its history)."""
+    if not done:
+        return stage_cfg
+    rerun = {**stage_cfg, **{k: done[k] for k in ("from_sha256", "history") if k in done}}
+    if _load_ckpt(ckpt_path, rerun, quiet=True):
+        return rerun
+    return {**stage_cfg, "history": done}
+
+
 # ----------------------------------------------------------------------------- placement stage
 def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", seed: int = 0,
                      epochs: int = 10, lr_factor: float = 0.1, progress: bool = True) -> dict:
@@ -546,13 +558,8 @@ def refine_placement(run_dir: str | Path, data: PartData, device: str = "cpu", s
             "aw": torch.optim.Adam(loc_aw.parameters(), tcfg.lr_loc * lr_factor)}
     stage_cfg = {"pcn_sha256": rec["sha256"], "from_sha256": loc_rec["sha256"],
                  "epochs": epochs, "lr_factor": lr_factor, "seed": seed}
-    done = (loc_rec.get("extra") or {}).get("placement")
-    rerun = done and {**stage_cfg, **{k: done[k] for k in ("from_sha256", "history") if k in done}}
-    if rerun and _load_ckpt(run_dir / "ckpt" / "placement.pt", rerun, quiet=True):
-        stage_cfg = rerun  # a re-run of this stage: resume it
-    elif done:
-        stage_cfg["history"] = done  # another schedule on top of an earlier one
     ckpt_path = run_dir / "ckpt" / "placement.pt"
+    stage_cfg = _schedule(ckpt_path, stage_cfg, (loc_rec.get("extra") or {}).get("placement"))
     start = _resume(_load_ckpt(ckpt_path, stage_cfg), {"geo": loc_geo, "aw": loc_aw}, opts,
                     "placement", epochs)
     log = JsonlLog(run_dir / "logs" / "placement.jsonl")
@@ -624,12 +631,7 @@ def refine_reconstruction(run_dir: str | Path, data: PartData, device: str = "cp
     stage_cfg = {"from_sha256": rec["sha256"], "epochs": epochs, "lr_factor": lr_factor,
                  "seed": seed, "recon_loss": tcfg.recon_loss, "iou_weight": tcfg.iou_weight}
     ckpt_path = run_dir / "ckpt" / "reconstruction.pt"
-    done = (rec.get("extra") or {}).get("reconstruction")
-    if done and _load_ckpt(ckpt_path, {**stage_cfg, "from_sha256": done["from_sha256"]},
-                           quiet=True):
-        stage_cfg["from_sha256"] = done["from_sha256"]  # re-run of this stage: resume it
-    elif done:
-        stage_cfg["history"] = done  # another schedule on top of an earlier one
+    stage_cfg = _schedule(ckpt_path, stage_cfg, (rec.get("extra") or {}).get("reconstruction"))
     start = _resume(_load_ckpt(ckpt_path, stage_cfg), {"ae": ae}, {"ae": opt},
                     "reconstruction", epochs)
     ae.eval()  # batch norm on its running statistics throughout
