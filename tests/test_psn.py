@@ -192,4 +192,5 @@ def test_train_psn_pipeline_and_resume(tmp_path):
     other = lambda v: torch.sigmoid(v.flatten(1) @ (2 * w))  # noqa: E731
     redo = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=other, configs=cfgs)
     assert not redo["cimle"].get("skipped")
+    assert again["classifier"]["skipped"] and not redo["classifier"].get("skipped")
     assert redo["cimle"]["codes_sha256"] != res["cimle"]["codes_sha256"]

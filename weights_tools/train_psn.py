@@ -225,6 +225,24 @@ def train_classifier(codes: dict, dataset, seed: int, epochs_scale: float, log_p
                  "test_parts": int(len(te))}
 
 
+def _sha256(*tensors: torch.Tensor) -> str:
+    return hashlib.sha256(b"".join(t.cpu().numpy().tobytes() for t in tensors)).hexdigest()
+
+
+def _kept(wdir: Path, name: str, codes_sha: str) -> dict | None:
+    """The record of a saved ``name`` that learned from the codes hashed ``codes_sha`` (marked
+    skipped), else None. Why: an unpacked bundle's models, or a run's whose dataset was
+    regenerated (moved placements change every assembly code), would otherwise be kept
+    without a word."""
+    if not ((wdir / f"{name}.json").is_file() and (wdir / f"{name}.safetensors").is_file()):
+        return None
+    extra = json.loads((wdir / f"{name}.json").read_text()).get("extra", {})
+    if extra.get("codes_sha256") == codes_sha:
+        return {**extra, "skipped": True}
+    print(f"[psn] {name}: saved from other training codes; training it again")
+    return None
+
+
 def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", seed: int = 0,
               epochs_scale: float = 1.0, encode: Encode | None = None, overwrite: bool = False,
               max_pairs_per_shape: int | None = None, configs: dict[str, dict] | None = None,
@@ -254,19 +272,14 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
     z_tr = zp[torch.as_tensor(codes["train"].target_part)].to(dev)
     y_te = codes["y_test"]
     z_te = zp[torch.as_tensor(codes["test"].target_part)]
-    # What the PSNs learn from: a saved one is kept only if it learned from these very codes.
-    # Why: an unpacked bundle's PSNs, or a run's whose dataset was regenerated (placements that
-    # moved change every assembly code), would otherwise be kept without a word.
-    codes_sha = hashlib.sha256(y_tr.cpu().numpy().tobytes() + z_tr.cpu().numpy().tobytes()
-                               ).hexdigest()
+    # what the PSNs learn from: a saved one is kept only if it learned from these very codes
+    codes_sha = _sha256(y_tr, z_tr)
     for i, kind in enumerate(kinds):
         name = f"psn_{kind}"
-        if not overwrite and (wdir / f"{name}.json").is_file() and (wdir / f"{name}.safetensors").is_file():
-            rec = json.loads((wdir / f"{name}.json").read_text())
-            if rec.get("extra", {}).get("codes_sha256") == codes_sha:
-                results[kind] = {**rec.get("extra", {}), "skipped": True}
-                continue
-            print(f"[psn] {name}: saved from other training codes; training it again")
+        kept = None if overwrite else _kept(wdir, name, codes_sha)
+        if kept is not None:
+            results[kind] = kept
+            continue
         cfg = make_config(kind, **(configs or {}).get(kind, {}))
         model = make_psn(kind, cfg).to(dev)
         # fixed step budget: fewer epochs over a larger pair set (see PSNConfig.ref_pairs)
@@ -285,11 +298,14 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         results[kind] = info
     if classifier:
         name = "label_classifier"
-        if not overwrite and (wdir / f"{name}.json").is_file() and (wdir / f"{name}.safetensors").is_file():
-            rec = json.loads((wdir / f"{name}.json").read_text())
-            results["classifier"] = {**rec.get("extra", {}), "skipped": True}
+        # it learns labels from the part codes: the same rule as the PSNs'
+        parts_sha = _sha256(zp, torch.as_tensor(np.asarray(_get(dataset, "parts", "label"))))
+        kept = None if overwrite else _kept(wdir, name, parts_sha)
+        if kept is not None:
+            results["classifier"] = kept
         else:
             clf, info = train_classifier(codes, dataset, seed, epochs_scale, ldir / f"{name}.jsonl")
+            info["codes_sha256"] = parts_sha
             weights.save_module(wdir, name, clf, clf.config, extra=info)
             results["classifier"] = info
         results["label_accuracy"] = results["classifier"].get("label_accuracy")
