@@ -75,3 +75,86 @@ def test_initial_parts_sit_where_the_placement_prior_puts_them(tmp_path):
     for p in parts:
         assert p.scale == pytest.approx(0.45, rel=0.02)
         assert p.translation[2] == pytest.approx(0.21, abs=0.01)
+
+
+def two_families(n=2000, d=6, seed=0):
+    """Codes of two families of one label (round and square seats, say): clusters at 0.3 and
+    0.7 on every coordinate, spread 0.03 within each."""
+    g = torch.Generator().manual_seed(seed)
+    fam = torch.randint(2, (n,), generator=g)
+    z = 0.3 + 0.4 * fam[:, None].float() + 0.03 * torch.randn(n, d, generator=g)
+    return z, torch.zeros(n, dtype=torch.long)
+
+
+def test_mixture_prior_draws_near_real_families_at_their_full_spread():
+    """One Gaussian fitted to two families draws most codes between them at temperature 1 (and
+    too few far out at a lower one); the tied mixture draws them inside the families, with the
+    data's spread."""
+    z, lab = two_families()
+    gen = lambda: torch.Generator().manual_seed(1)  # noqa: E731
+
+    def off_family(x):  # share of draws farther than 4 within-family SDs from both centres
+        d = torch.minimum((x - 0.3).norm(dim=1), (x - 0.7).norm(dim=1)) / (0.03 * 6 ** 0.5)
+        return float((d > 2.0).float().mean())
+
+    one = LatentPrior(PriorConfig(latent_dim=6, num_labels=1, temperature=1.0)).fit(z, lab)
+    mix = LatentPrior(PriorConfig(latent_dim=6, num_labels=1, temperature=1.0,
+                                  components=4)).fit(z, lab)
+    a, b = one.sample(4000, gen())[0], mix.sample(4000, gen())[0]
+    assert off_family(a) > 0.5
+    assert off_family(b) < 0.05
+    # the mixture keeps the data's total spread (between + within the families)
+    assert b.std(0).mean() == pytest.approx(z.std(0).mean(), rel=0.05)
+    # and both families at their frequency
+    assert float((b[:, 0] > 0.5).float().mean()) == pytest.approx(
+        float((z[:, 0] > 0.5).float().mean()), abs=0.03)
+
+
+def test_mixture_prior_round_trips_through_a_bundle_file(tmp_path):
+    """The centres are buffers: saved and loaded with the prior (safetensors, half precision),
+    so a loaded mixture draws what the fitted one drew, to the stored precision."""
+    from diverse_parts.engine import weights
+
+    z, lab = two_families(300)
+    cfg = PriorConfig(latent_dim=6, num_labels=2, temperature=1.0, components=8)
+    prior = LatentPrior(cfg).fit(z, lab)  # label 1 has no rows: weight 0, never drawn
+    weights.save_module(tmp_path, "prior", prior, prior.config)
+    back = weights.load_module(tmp_path, "prior")
+    assert back.config.components == 8
+    a = prior.sample(16, torch.Generator().manual_seed(5))[0]
+    b = back.sample(16, torch.Generator().manual_seed(5))[0]
+    assert torch.allclose(a, b, atol=2e-3)
+    # more centres than rows: the extra ones carry no weight
+    few = LatentPrior(PriorConfig(latent_dim=6, num_labels=1, components=8)).fit(
+        z[:3], lab[:3])
+    assert int((few.centre_weight[0] > 0).sum()) <= 3
+    assert float(few.centre_weight[0].sum()) == pytest.approx(1.0)
+
+
+def test_prior_stage_fits_the_mixture_on_a_run(tmp_path):
+    """``train_prior`` on a run (its PCN encoder) and a dataset writes a prior with the mixture
+    recipe, which draws codes and placements in range for every label of the data."""
+    import shutil
+
+    procedural = pytest.importorskip("weights_tools.procedural")
+    from diverse_parts.engine import weights
+    from diverse_parts.engine.session import Session
+    from weights_tools.dataset import load_dataset, preprocess
+    from weights_tools.train_prior import COMPONENTS, train_prior
+
+    data = tmp_path / "data"
+    preprocess(procedural.generate_many("chair", 10, seed=0), "chair", data, samples=256,
+               progress=False)
+    ds = load_dataset(data)
+    (tmp_path / "run" / "weights").mkdir(parents=True)
+    for f in ("pcn.json", "pcn.safetensors"):  # the shipped encoder
+        shutil.copy(Session("chair").bundle / f, tmp_path / "run" / "weights" / f)
+    res = train_prior(tmp_path / "run", ds)
+    assert res["prior_components"] == COMPONENTS and res["prior_temperature"] == 1.0
+    prior = weights.load_module(tmp_path / "run" / "weights", "prior")
+    assert prior.config.components == COMPONENTS and prior.config.placement
+    present = sorted(set(np.asarray(ds.label)[np.asarray(ds.split_parts("train"))].tolist()))
+    for lab in present:
+        z, labels, (s, t) = prior.sample_placed(32, torch.Generator().manual_seed(lab), lab)
+        assert labels.eq(lab).all() and ((z >= 0) & (z <= 1)).all()
+        assert ((t.abs() + s[:, None] / 2) <= 0.5 + 1e-6).all()

@@ -1,4 +1,8 @@
-"""Fit the per-label latent prior (initial parts) on the train split's part codes."""
+"""Fit the per-label latent prior (initial parts) on the train split's part codes.
+
+A mixture of ``COMPONENTS`` Gaussians per label with one shared covariance, drawn at
+temperature 1 (see ``models.prior``): session 16 measured it against the single Gaussian drawn
+at 0.8, the bundles' prior until then, in docs/RESULTS.md."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,8 +14,11 @@ from diverse_parts.engine import weights
 from diverse_parts.engine.models.prior import LatentPrior, PriorConfig
 from weights_tools.train_psn import encode_grids, load_encoder
 
+COMPONENTS = 16  # ~25 training rows per centre for a 400-shape split
 
-def train_prior(run_dir: str | Path, ds, device: str = "cpu", placement: bool = True) -> dict:
+
+def train_prior(run_dir: str | Path, ds, device: str = "cpu", placement: bool = True,
+                components: int = COMPONENTS, temperature: float = 1.0) -> dict:
     """Fit the prior on the train split's codes (and, with ``placement``, their placements in
     their shapes: initial parts then sit where real ones do, at their real spread)."""
     run_dir = Path(run_dir)
@@ -20,11 +27,13 @@ def train_prior(run_dir: str | Path, ds, device: str = "cpu", placement: bool = 
     z = encode_grids(encode, lambda idx: ds.part_grids(parts[idx]), len(parts), desc="prior")
     labels = torch.as_tensor(np.asarray(ds.label)[parts].astype(np.int64))
     prior = LatentPrior(PriorConfig(latent_dim=z.shape[1], num_labels=len(ds.labels),
-                                    placement=placement))
+                                    placement=placement, components=components,
+                                    temperature=temperature))
     scale = translation = None
     if placement:
         scale = torch.as_tensor(np.asarray(ds.scale)[parts], dtype=torch.float32)
         translation = torch.as_tensor(np.asarray(ds.translation)[parts], dtype=torch.float32)
     prior.fit(z.cpu().float(), labels, scale, translation)
     weights.save_module(run_dir / "weights", "prior", prior, prior.config)
-    return {"prior_parts": int(len(parts)), "prior_placement": bool(placement)}
+    return {"prior_parts": int(len(parts)), "prior_placement": bool(placement),
+            "prior_components": int(components), "prior_temperature": float(temperature)}

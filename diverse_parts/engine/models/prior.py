@@ -9,6 +9,14 @@ With ``placement``, the Gaussian is joint over the code and the part's placement
 distribution given the code, instead of being regressed from the part alone. A seat alone does
 not say how high the chair puts it; regressing it gave every synthesized chair a seat near the
 mean height (session 9: seat-centre height spread 0.06 against the test chairs' 0.15).
+
+With ``components`` > 1, each label's Gaussian is a mixture of that many with one shared
+("tied") covariance: k-means centres of the training rows plus the covariance within the
+clusters. A label's codes are not one blob (round and square seats, bodies of several guitar
+families), and a single Gaussian had to be drawn at a temperature below 1 to stay out of the
+space between them, which left initial parts less varied than real ones (session 16: guitar
+body widths spread 0.040 against the test bodies' 0.060). The mixture is drawn at temperature
+1: its total covariance is the data's, and its samples stay near real clusters.
 """
 from __future__ import annotations
 
@@ -26,6 +34,7 @@ class PriorConfig(ConfigBase):
     num_labels: int = 4
     temperature: float = 0.8  # < 1 keeps samples nearer the typical part (the code's noise only)
     placement: bool = False  # also model (log s, tx, ty, tz) jointly with the code
+    components: int = 1  # mixture centres per label, sharing one covariance (1: one Gaussian)
 
     @property
     def dim(self) -> int:
@@ -39,6 +48,10 @@ class LatentPrior(nn.Module):
         self.register_buffer("mean", torch.full((c.num_labels, c.dim), 0.5))
         self.register_buffer("chol", torch.eye(c.dim).repeat(c.num_labels, 1, 1) * 0.01)
         self.register_buffer("weight", torch.full((c.num_labels,), 1.0 / c.num_labels))
+        if c.components > 1:  # offsets of the centres from each label's mean, and their weights
+            self.register_buffer("centres", torch.zeros(c.num_labels, c.components, c.dim))
+            self.register_buffer("centre_weight",
+                                 torch.full((c.num_labels, c.components), 1.0 / c.components))
 
     @torch.no_grad()
     def fit(self, z: torch.Tensor, labels: torch.Tensor, scale: torch.Tensor | None = None,
@@ -57,7 +70,19 @@ class LatentPrior(nn.Module):
                 self.weight[k] = 0.0
                 continue
             self.mean[k] = zk.mean(0).float()
-            cov = torch.cov(zk.T) if len(zk) > 1 else torch.zeros(dim, dim, dtype=zk.dtype)
+            resid = zk
+            if c.components > 1:
+                centres, assign = _kmeans(zk, c.components, seed=k)
+                kk = len(centres)  # fewer than asked when the label has fewer rows
+                self.centres[k] = 0.0
+                self.centres[k, :kk] = (centres - zk.mean(0)).float()
+                self.centre_weight[k] = torch.bincount(
+                    assign, minlength=c.components).double().div(len(zk)).float()
+                # the covariance within the clusters, pooled (centred per cluster)
+                resid = zk - centres[assign] + zk.mean(0)
+            cov = torch.cov(resid.T) if len(zk) > 1 else torch.zeros(dim, dim, dtype=zk.dtype)
+            if c.components > 1 and len(zk) > kk:  # pooled: n - k degrees of freedom
+                cov = cov * (len(zk) - 1) / (len(zk) - kk)
             # jitter keeps the factor defined; far smaller on the placement dims, where real
             # spreads are small (a chair's seat is centred in x to 0.004)
             jitter = torch.full((dim,), 1e-4, dtype=cov.dtype)
@@ -88,6 +113,9 @@ class LatentPrior(nn.Module):
         eps = torch.randn(n, c.dim, generator=generator)
         eps[:, :c.latent_dim] *= c.temperature
         x = self.mean[labels] + torch.einsum("nij,nj->ni", self.chol[labels], eps)
+        if c.components > 1:
+            pick = torch.multinomial(self.centre_weight[labels], 1, generator=generator)[:, 0]
+            x = x + self.centres[labels, pick]
         z = x[:, :c.latent_dim].clamp(0.0, 1.0)
         if not c.placement:
             return z, labels, None
@@ -96,3 +124,29 @@ class LatentPrior(nn.Module):
         half = (0.5 - 0.5 * s)[:, None]
         t = torch.maximum(torch.minimum(x[:, c.latent_dim + 1:], half), -half)
         return z, labels, (s, t)
+
+
+def _kmeans(x: torch.Tensor, k: int, seed: int, iters: int = 50
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(centres [k', D], assignment [n]) of Lloyd's k-means on rows ``x``, k-means++ seeded;
+    k' = min(k, n) and a centre that loses all its rows keeps its last position."""
+    gen = torch.Generator().manual_seed(int(seed))
+    n = len(x)
+    k = min(k, n)
+    centres = x[torch.randint(n, (1,), generator=gen)]
+    while len(centres) < k:  # k-means++: the next centre far from those chosen
+        d = torch.cdist(x, centres).min(1).values ** 2
+        nxt = torch.multinomial(d / d.sum() if d.sum() > 0 else torch.ones(n) / n, 1,
+                                generator=gen)
+        centres = torch.cat([centres, x[nxt]])
+    for _ in range(iters):
+        assign = torch.cdist(x, centres).argmin(1)
+        new = centres.clone()
+        for j in range(k):
+            rows = x[assign == j]
+            if len(rows):
+                new[j] = rows.mean(0)
+        if torch.equal(new, centres):
+            break
+        centres = new
+    return centres, torch.cdist(x, centres).argmin(1)
