@@ -158,3 +158,39 @@ def test_prior_stage_fits_the_mixture_on_a_run(tmp_path):
         z, labels, (s, t) = prior.sample_placed(32, torch.Generator().manual_seed(lab), lab)
         assert labels.eq(lab).all() and ((z >= 0) & (z <= 1)).all()
         assert ((t.abs() + s[:, None] / 2) <= 0.5 + 1e-6).all()
+
+
+def test_a_refitted_prior_joins_a_shipped_bundle(tmp_path):
+    """``export --unpack``, a new prior in the run, ``export --add prior``: the bundle loads with
+    the new prior, every other file is as it was, and the manifest's training total stays the
+    sum of its stages with the prior's new time."""
+    import json
+    import shutil
+
+    from diverse_parts.engine import weights
+    from diverse_parts.engine.session import Session
+    from weights_tools import export
+
+    bundle = tmp_path / "guitar"
+    shutil.copytree(Session("guitar").bundle, bundle)
+    before = json.loads((bundle / weights.MANIFEST).read_text())
+    run = tmp_path / "run"
+    export.unpack(bundle, run)
+    old = weights.load_module(run / "weights", "prior")
+    z, lab = two_families(200, d=old.config.latent_dim)
+    t = torch.zeros(200, 3)
+    prior = LatentPrior(PriorConfig(latent_dim=old.config.latent_dim,
+                                    num_labels=old.config.num_labels, placement=True,
+                                    temperature=1.0, components=4)
+                        ).fit(z, lab, torch.full((200,), 0.4), t)
+    weights.save_module(run / "weights", "prior", prior, prior.config)
+    times = json.loads((run / "timings.json").read_text())
+    times["prior"] = 123.0
+    (run / "timings.json").write_text(json.dumps(times))
+    man = export.add_to_bundle(run, bundle, "prior", "prior")
+    changed = {f for f in man["files"] if man["files"][f] != before["files"].get(f)}
+    assert changed == {"prior.json", "prior.safetensors"}
+    ts = man["training_seconds"]
+    assert ts["prior"] == 123.0
+    assert ts["total"] == pytest.approx(sum(v for k, v in ts.items() if k != "total"), abs=0.01)
+    assert weights.load_bundle(bundle)["modules"]["prior"].config.components == 4
