@@ -141,7 +141,8 @@ def _other_dataset(path: str, ds):
 
 def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,
                epochs_scale: float, data_path: str = "", warm_start: float | None = None,
-               sampler_data: str | None = None) -> dict:
+               sampler_data: str | None = None, prior_components: int | None = None,
+               prior_temperature: float | None = None) -> dict:
     """Run ``stages`` in order on a loaded dataset; returns {stage: metrics}."""
     from weights_tools import train_pcn
 
@@ -201,7 +202,12 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
         elif stage == "prior":
             from weights_tools.train_prior import train_prior
 
-            results[stage] = train_prior(out, ds, device)
+            from weights_tools.train_prior import COMPONENTS
+
+            k = COMPONENTS if prior_components is None else prior_components
+            temp = prior_temperature if prior_temperature is not None else (
+                1.0 if k > 1 else 0.8)  # a single Gaussian: the tempered draw it shipped with
+            results[stage] = train_prior(out, ds, device, components=k, temperature=temp)
         else:
             raise ValueError(f"unknown stage {stage}")
         _record_timing(out, stage, time.time() - t0, add=add_time)
@@ -227,6 +233,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--sampler-data", default=None, metavar="DIR",
                     help="sampler stage: learn from this dataset's parts (same category, shapes "
                          "the placement head never saw) instead of the training split")
+    ap.add_argument("--prior-components", type=int, default=None, metavar="K",
+                    help="prior stage: Gaussians per label (default 16; 1: one Gaussian, drawn "
+                         "at temperature 0.8 unless --prior-temperature says otherwise, the "
+                         "recipe of bundles before session 16 and of the shipped airplane)")
+    ap.add_argument("--prior-temperature", type=float, default=None, metavar="T",
+                    help="prior stage: scale of the code's noise when drawing (default 1.0 for "
+                         "a mixture, 0.8 for one Gaussian)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     if a.device == "cuda" and not torch.cuda.is_available():
@@ -241,5 +254,6 @@ def main(argv: list[str]) -> int:
         return 2
     stages = list(STAGES) if a.stage == "all" else [a.stage]
     run_stages(Path(a.out), ds, stages, [k for k in a.psn.split(",") if k], a.device, a.seed,
-               a.epochs_scale, a.data, warm_start=a.warm_start, sampler_data=a.sampler_data)
+               a.epochs_scale, a.data, warm_start=a.warm_start, sampler_data=a.sampler_data,
+               prior_components=a.prior_components, prior_temperature=a.prior_temperature)
     return 0
