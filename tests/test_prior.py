@@ -158,6 +158,11 @@ def test_prior_stage_fits_the_mixture_on_a_run(tmp_path):
         z, labels, (s, t) = prior.sample_placed(32, torch.Generator().manual_seed(lab), lab)
         assert labels.eq(lab).all() and ((z >= 0) & (z <= 1)).all()
         assert ((t.abs() + s[:, None] / 2) <= 0.5 + 1e-6).all()
+    # one Gaussian: the tempered draw the bundles before session 16 (and the airplane) use
+    one = train_prior(tmp_path / "run", ds, components=1)
+    assert one["prior_temperature"] == 0.8
+    cfg = weights.load_module(tmp_path / "run" / "weights", "prior").config
+    assert cfg.components == 1 and cfg.temperature == 0.8
 
 
 def test_a_refitted_prior_joins_a_shipped_bundle(tmp_path):

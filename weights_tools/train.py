@@ -200,14 +200,12 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
                          if isinstance(v, dict) and k != "classifier"})
             train_pcn._update_metrics(out, "psn", flat)
         elif stage == "prior":
-            from weights_tools.train_prior import train_prior
+            from weights_tools.train_prior import COMPONENTS, train_prior
 
-            from weights_tools.train_prior import COMPONENTS
-
-            k = COMPONENTS if prior_components is None else prior_components
-            temp = prior_temperature if prior_temperature is not None else (
-                1.0 if k > 1 else 0.8)  # a single Gaussian: the tempered draw it shipped with
-            results[stage] = train_prior(out, ds, device, components=k, temperature=temp)
+            results[stage] = train_prior(
+                out, ds, device,
+                components=COMPONENTS if prior_components is None else prior_components,
+                temperature=prior_temperature)
         else:
             raise ValueError(f"unknown stage {stage}")
         _record_timing(out, stage, time.time() - t0, add=add_time)

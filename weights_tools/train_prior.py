@@ -18,9 +18,13 @@ COMPONENTS = 16  # ~25 training rows per centre for a 400-shape split
 
 
 def train_prior(run_dir: str | Path, ds, device: str = "cpu", placement: bool = True,
-                components: int = COMPONENTS, temperature: float = 1.0) -> dict:
+                components: int = COMPONENTS, temperature: float | None = None) -> dict:
     """Fit the prior on the train split's codes (and, with ``placement``, their placements in
-    their shapes: initial parts then sit where real ones do, at their real spread)."""
+    their shapes: initial parts then sit where real ones do, at their real spread).
+    ``temperature`` defaults to 1 for a mixture and to 0.8 for one Gaussian (the tempered draw
+    the single Gaussian shipped with)."""
+    if temperature is None:
+        temperature = 1.0 if components > 1 else 0.8
     run_dir = Path(run_dir)
     encode = load_encoder(run_dir, device)
     parts = np.asarray(ds.split_parts("train"))
