@@ -234,7 +234,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--prior-components", type=int, default=None, metavar="K",
                     help="prior stage: Gaussians per label (default 16; 1: one Gaussian, drawn "
                          "at temperature 0.8 unless --prior-temperature says otherwise, the "
-                         "recipe of bundles before session 16 and of the shipped airplane)")
+                         "recipe of bundles before session 16 and of the shipped chair and "
+                         "airplane)")
     ap.add_argument("--prior-temperature", type=float, default=None, metavar="T",
                     help="prior stage: scale of the code's noise when drawing (default 1.0 for "
                          "a mixture, 0.8 for one Gaussian)")
