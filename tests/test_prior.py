@@ -140,7 +140,7 @@ def test_prior_stage_fits_the_mixture_on_a_run(tmp_path):
     from diverse_parts.engine import weights
     from diverse_parts.engine.session import Session
     from weights_tools.dataset import load_dataset, preprocess
-    from weights_tools.train_prior import COMPONENTS, train_prior
+    from weights_tools.train_prior import MIXTURE_COMPONENTS, train_prior
 
     data = tmp_path / "data"
     preprocess(procedural.generate_many("chair", 10, seed=0), "chair", data, samples=256,
@@ -149,17 +149,17 @@ def test_prior_stage_fits_the_mixture_on_a_run(tmp_path):
     (tmp_path / "run" / "weights").mkdir(parents=True)
     for f in ("pcn.json", "pcn.safetensors"):  # the shipped encoder
         shutil.copy(Session("chair").bundle / f, tmp_path / "run" / "weights" / f)
-    res = train_prior(tmp_path / "run", ds)
-    assert res["prior_components"] == COMPONENTS and res["prior_temperature"] == 1.0
+    res = train_prior(tmp_path / "run", ds, components=MIXTURE_COMPONENTS)
+    assert res["prior_components"] == MIXTURE_COMPONENTS and res["prior_temperature"] == 1.0
     prior = weights.load_module(tmp_path / "run" / "weights", "prior")
-    assert prior.config.components == COMPONENTS and prior.config.placement
+    assert prior.config.components == MIXTURE_COMPONENTS and prior.config.placement
     present = sorted(set(np.asarray(ds.label)[np.asarray(ds.split_parts("train"))].tolist()))
     for lab in present:
         z, labels, (s, t) = prior.sample_placed(32, torch.Generator().manual_seed(lab), lab)
         assert labels.eq(lab).all() and ((z >= 0) & (z <= 1)).all()
         assert ((t.abs() + s[:, None] / 2) <= 0.5 + 1e-6).all()
-    # one Gaussian: the tempered draw the bundles before session 16 (and the airplane) use
-    one = train_prior(tmp_path / "run", ds, components=1)
+    # the default, one Gaussian: the tempered draw the chair and airplane bundles use
+    one = train_prior(tmp_path / "run", ds)
     assert one["prior_temperature"] == 0.8
     cfg = weights.load_module(tmp_path / "run" / "weights", "prior").config
     assert cfg.components == 1 and cfg.temperature == 0.8

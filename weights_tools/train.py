@@ -232,10 +232,10 @@ def main(argv: list[str]) -> int:
                     help="sampler stage: learn from this dataset's parts (same category, shapes "
                          "the placement head never saw) instead of the training split")
     ap.add_argument("--prior-components", type=int, default=None, metavar="K",
-                    help="prior stage: Gaussians per label (default 16; 1: one Gaussian, drawn "
-                         "at temperature 0.8 unless --prior-temperature says otherwise, the "
-                         "recipe of bundles before session 16 and of the shipped chair and "
-                         "airplane)")
+                    help="prior stage: Gaussians per label (default 1: one Gaussian, drawn at "
+                         "temperature 0.8 unless --prior-temperature says otherwise, the shipped "
+                         "chair's and airplane's; 16: a mixture sharing one covariance, the "
+                         "shipped guitar's)")
     ap.add_argument("--prior-temperature", type=float, default=None, metavar="T",
                     help="prior stage: scale of the code's noise when drawing (default 1.0 for "
                          "a mixture, 0.8 for one Gaussian)")

@@ -1,8 +1,9 @@
 """Fit the per-label latent prior (initial parts) on the train split's part codes.
 
-A mixture of ``COMPONENTS`` Gaussians per label with one shared covariance, drawn at
-temperature 1 (see ``models.prior``): session 16 measured it against the single Gaussian drawn
-at 0.8, the bundles' prior until then, in docs/RESULTS.md."""
+One Gaussian per label drawn at temperature 0.8 by default, or with ``components`` > 1 a
+mixture sharing one covariance, drawn at temperature 1 (see ``models.prior``). Session 16
+measured both (docs/RESULTS.md): the mixture ships with the guitar; the chair's default model
+and the airplane did better with the single Gaussian."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,7 +15,8 @@ from diverse_parts.engine import weights
 from diverse_parts.engine.models.prior import LatentPrior, PriorConfig
 from weights_tools.train_psn import encode_grids, load_encoder
 
-COMPONENTS = 16  # ~25 training rows per centre for a 400-shape split
+COMPONENTS = 1
+MIXTURE_COMPONENTS = 16  # the guitar's: ~25 training rows per centre for a 400-shape split
 
 
 def train_prior(run_dir: str | Path, ds, device: str = "cpu", placement: bool = True,
