@@ -107,10 +107,10 @@ def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) ->
     info.setdefault("metrics", {}).update(_run_json(run, "metrics.json").get(stage, {}))
     seconds = _run_json(run, "timings.json").get(stage)
     if seconds is not None:
-        t = info.setdefault("training_seconds", {})
-        t[stage] = seconds
-        if "total" in t:  # the sum of the stages, as train records it
-            t["total"] = round(sum(v for k, v in t.items() if k != "total"), 2)
+        from .train import with_total
+
+        t = {**info.get("training_seconds", {}), stage: seconds}
+        info["training_seconds"] = with_total(t) if "total" in t else t
     info = {k: v for k, v in info.items() if k not in ("models", "files", "bytes")}
     return _write_checked_manifest(bundle, info)
 

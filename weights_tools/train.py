@@ -37,14 +37,18 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def with_total(t: dict) -> dict:
+    """Stage timings with ``total`` set to the sum of the stages."""
+    return {**t, "total": round(sum(v for k, v in t.items() if k != "total"), 2)}
+
+
 def _record_timing(out: Path, stage: str, seconds: float, add: bool = False) -> None:
     """Wall-clock seconds of ``stage`` in ``timings.json`` (``add``: on top of what the stage
     already took, as a warm-started stage goes on from earlier training)."""
     p = out / "timings.json"
     t = json.loads(p.read_text()) if p.is_file() else {}
     t[stage] = round(seconds + (t.get(stage, 0.0) if add else 0.0), 2)
-    t["total"] = round(sum(v for k, v in t.items() if k != "total"), 2)
-    p.write_text(json.dumps(t, indent=2, sort_keys=True))
+    p.write_text(json.dumps(with_total(t), indent=2, sort_keys=True))
 
 
 def adds_to_earlier_time(out: Path, stage: str, warm_start: float | None) -> bool:

@@ -70,7 +70,7 @@ class LatentPrior(nn.Module):
                 self.weight[k] = 0.0
                 continue
             self.mean[k] = zk.mean(0).float()
-            resid = zk
+            resid, centred = zk, 1  # rows, and the degrees of freedom their centring took
             if c.components > 1:
                 centres, assign = _kmeans(zk, c.components, seed=k)
                 kk = len(centres)  # fewer than asked when the label has fewer rows
@@ -78,11 +78,11 @@ class LatentPrior(nn.Module):
                 self.centres[k, :kk] = (centres - zk.mean(0)).float()
                 self.centre_weight[k] = torch.bincount(
                     assign, minlength=c.components).double().div(len(zk)).float()
-                # the covariance within the clusters, pooled (centred per cluster)
-                resid = zk - centres[assign] + zk.mean(0)
-            cov = torch.cov(resid.T) if len(zk) > 1 else torch.zeros(dim, dim, dtype=zk.dtype)
-            if c.components > 1 and len(zk) > kk:  # pooled: n - k degrees of freedom
-                cov = cov * (len(zk) - 1) / (len(zk) - kk)
+                # the covariance within the clusters, pooled (centred per cluster): n - k
+                # degrees of freedom
+                resid, centred = zk - centres[assign] + zk.mean(0), kk
+            cov = (torch.cov(resid.T, correction=min(centred, len(zk) - 1)) if len(zk) > 1
+                   else torch.zeros(dim, dim, dtype=zk.dtype))
             # jitter keeps the factor defined; far smaller on the placement dims, where real
             # spreads are small (a chair's seat is centred in x to 0.004)
             jitter = torch.full((dim,), 1e-4, dtype=cov.dtype)
