@@ -212,6 +212,48 @@ def test_seed_spread_is_the_mean_and_sample_sd_of_each_figure():
     assert E.seed_spread(runs[:1])["cov_pct"]["sd"] == 0.0
 
 
+def _one_point_sets(xs) -> np.ndarray:
+    return np.array([[[x, 0.0, 0.0]] for x in xs])
+
+
+def test_reference_draws_of_the_reference_itself_cover_it_all():
+    ref = _one_point_sets([0.0, 1.0, 2.0])
+    d = E.reference_draws(ref, ref, n=3, draws=20, target_cov=100.0)
+    assert d["cov_pct"]["mean"] == pytest.approx(100.0) and d["cov_pct"]["sd"] == 0.0
+    assert d["mmd_e3"]["mean"] == 0.0 and d["jsd_e2"]["mean"] == pytest.approx(0.0, abs=1e-12)
+    assert d["share_cov_at_target"] == 1.0 and (d["n"], d["pool"]) == (3, 3)
+
+
+def test_reference_draws_of_a_shifted_pool_measure_the_shift():
+    ref = _one_point_sets([0.0, 1.0, 2.0])
+    # each pooled point 0.1 from one reference point: CD (squared, both ways) 2 * 0.01
+    pool = _one_point_sets([0.1, 1.1, 2.1, 0.1, 1.1, 2.1])
+    d = E.reference_draws(pool, ref, n=3, draws=200, seed=0, target_cov=100.0)
+    # a draw covers the references it holds a copy of: 1, 2 or 3 of them
+    assert 100 / 3 - 1e-6 <= d["cov_pct"]["p5"] <= d["cov_pct"]["mean"] <= 100.0
+    assert 0 < d["share_cov_at_target"] < 1 and d["cov_pct"]["sd"] > 0
+    # a draw holding all three has MMD 0.02 (x 10^3: 20); one missing a reference, more
+    assert d["mmd_e3"]["p5"] == pytest.approx(20.0) and d["mmd_e3"]["mean"] > 20.0
+
+
+def test_merge_seeds_refuses_another_dataset_or_engine():
+    row = {"cov_pct": 50.0, "mmd_e3": 1.0, "jsd_e2": 2.0, "nna_pct": 60.0}
+    full = {"category": "chair", "weights": "w", "dataset_hash": "h",
+            "synthesis": {"cimle": dict(row), "cgan": dict(row)}}
+    seeds = {"category": "chair", "weights": "w", "dataset_hash": "h",
+             "synthesis": {"cimle": {**row, "seeds": {"offsets": [0, 1000]}},
+                           "training_set": {"draws": {"n": 100}}}}
+    m = E.merge_seeds(full, seeds, "cmd")
+    assert m["synthesis"]["cimle"]["seeds"] == {"offsets": [0, 1000]}
+    assert m["synthesis"]["training_set"]["draws"] == {"n": 100} and m["seeds_command"] == "cmd"
+    assert "seeds" not in full["synthesis"]["cimle"]  # the input is left as it was
+    with pytest.raises(ValueError, match="dataset_hash"):
+        E.merge_seeds({**full, "dataset_hash": "other"}, seeds, "cmd")
+    moved = {**seeds, "synthesis": {"cimle": {**row, "cov_pct": 49.0, "seeds": {}}}}
+    with pytest.raises(ValueError, match="re-run the full evaluation"):
+        E.merge_seeds(full, moved, "cmd")
+
+
 def test_report_replaces_only_its_section(tmp_path):
     path = tmp_path / "RESULTS.md"
     path.write_text("# Results\n\nkeep me\n\n<!-- eval:chair:begin -->\nold\n"
@@ -287,9 +329,21 @@ def test_cli_on_three_shapes(tmp_path):
                  "--json", str(out1), "--n", "3", "--psn", "cimle", "--workers", "1",
                  "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
                  "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines"),
-                 "--synthesis-seeds", "2"])
+                 "--synthesis-seeds", "2", "--merge-into", str(out)])
     assert rc == 0
     r1 = json.loads(out1.read_text())
+    # merged into the full run's JSON: cIMLE's spread and the training set's draws join it,
+    # every other figure stays the full run's
+    merged = json.loads(out.read_text())
+    assert merged["details"]["synthesis"]["cimle"]["seeds"] == r1["details"]["synthesis"][
+        "cimle"]["seeds"]
+    assert merged["details"]["synthesis"]["training_set"]["draws"]["n"] == 3
+    assert merged["details"]["seeds_command"] == r1["details"]["command"]
+    assert "--merge-into" in merged["details"]["seeds_command"]
+    for key in ("diversity", "counts", "synthesis", "placement_failures"):
+        assert merged[key] == r[key]
+    assert merged["details"]["models"] == r["details"]["models"]
+    assert "training_set, 200 draws" in R.render_section("chair", merged["details"])
     assert r["details"]["workers"] > 1 and r1["details"]["workers"] == 1
     for key in ("diversity", "counts", "synthesis"):
         assert r1[key]["cimle"] == r[key]["cimle"]

@@ -78,6 +78,10 @@ def check_targets(r: dict) -> list[str]:
         beside = "" if not spread else (
             f"; mean over {len(spread['values'])} seed sets {spread['mean']:.1f} +- "
             f"{spread['sd']:.1f} %, the verdict's figure")
+        dr = syn.get("training_set", {}).get("draws")
+        if dr:  # what real shapes score, so a miss can be read against the data's own spread
+            beside += (f"; the training set's own {dr['n']}-shape draws "
+                       f"{dr['cov_pct']['mean']:.1f} +- {dr['cov_pct']['sd']:.1f} %")
         out.append(f"- COV >= {TARGET_COV:.0f} % for the best PSN: "
                    f"{'met' if cov >= TARGET_COV else 'MISSED'} "
                    f"({best}: {b['cov_pct']:.0f} %{beside})")
@@ -187,6 +191,19 @@ def render_section(category: str, r: dict) -> str:
                           ("nna_pct", ".1f"))]
                 vals = ", ".join(f"{x:.0f}" for x in v["cov_pct"]["values"])
                 L.append(f"| {k} | {' | '.join(cells)} | {vals} |")
+            dr = syn.get("training_set", {}).get("draws")
+            if dr:
+                cells = [f"{dr[key]['mean']:{fmt}} +- {dr[key]['sd']:{fmt}}" for key, fmt in
+                         (("cov_pct", ".1f"), ("mmd_e3", ".3f"), ("jsd_e2", ".3f"))]
+                L.append(f"| training_set, {dr['draws']} draws | {' | '.join(cells)} | - | "
+                         f"5-95 %: {dr['cov_pct']['p5']:.0f}-{dr['cov_pct']['p95']:.0f} |")
+                L += ["", f"The last row is the yardstick for the spread: {dr['draws']} random "
+                      f"sets of {dr['n']} of the {dr['pool']} training shapes (real shapes from "
+                      "the data's own distribution, none in the test set), scored against the "
+                      "test shapes like a method's 100 shapes. It is what a sampler as good as "
+                      "the data would score"
+                      + (f"; {100 * dr['share_cov_at_target']:.0f} % of its draws reach COV >= "
+                         f"{dr['target_cov']:.0f} %." if "share_cov_at_target" in dr else ".")]
         ae = syn.get("imnet_baseline", {}).get("training")
         if ae:
             latent = ("then an IM-NET-style latent GAN (WGAN-GP; MLP generator and critic) "

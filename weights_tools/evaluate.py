@@ -51,7 +51,7 @@ from diverse_parts.engine.models.pcn import prepare_volume
 
 from . import baselines as B
 from . import metrics as M
-from .eval_report import update_results
+from .eval_report import TARGET_COV, update_results
 from .dataset import load_dataset, surface_samples
 
 GRID = 64
@@ -423,6 +423,38 @@ def seed_spread(runs: list[dict]) -> dict:
         v = np.array([float(r[key]) for r in runs])
         out[key] = {"values": v.tolist(), "mean": float(v.mean()),
                     "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+    return out
+
+
+REFERENCE_DRAWS = 200  # random subsets of the training shapes scored as a "perfect sampler"
+
+
+def reference_draws(pool: np.ndarray, ref: np.ndarray, n: int, draws: int = REFERENCE_DRAWS,
+                    seed: int = 0, target_cov: float | None = None) -> dict:
+    """COV, MMD and JSD of ``draws`` random ``n``-subsets (without replacement) of ``pool``
+    (point sets drawn from the data's own distribution: the training shapes) against ``ref``.
+
+    The training-set row of the table is one such draw. Its spread is what a sampler as good as
+    the data scores from one set of 100 shapes to the next, so it calibrates COV targets (COV
+    counts distinct nearest references, so it sits well under 100 % even for real shapes)."""
+    d = M.chamfer_matrix(pool, ref, workers=KD_WORKERS)
+    cell = [M.occupancy_counts([x]) for x in pool]
+    ref_counts = M.occupancy_counts(ref)
+    rng = np.random.default_rng(seed)
+    cov, mmd_, jsd_ = [], [], []
+    for _ in range(draws):
+        pick = rng.choice(len(pool), min(n, len(pool)), replace=False)
+        cov.append(100 * M.coverage(d[pick]))
+        mmd_.append(1e3 * M.mmd(d[pick]))
+        jsd_.append(1e2 * M.jsd_from_counts(np.sum([cell[i] for i in pick], 0), ref_counts))
+    out: dict = {"draws": int(draws), "n": int(min(n, len(pool))), "pool": int(len(pool))}
+    for key, v in (("cov_pct", cov), ("mmd_e3", mmd_), ("jsd_e2", jsd_)):
+        v = np.asarray(v)
+        out[key] = {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+                    "p5": float(np.percentile(v, 5)), "p95": float(np.percentile(v, 95))}
+    if target_cov is not None:
+        out["share_cov_at_target"] = float(np.mean(np.asarray(cov) >= target_cov - 1e-9))
+        out["target_cov"] = float(target_cov)
     return out
 
 
@@ -814,6 +846,11 @@ def synthesis_section(st: RunState) -> dict:
     train_pick = rng.choice(ds.train_shapes, min(n, len(ds.train_shapes)), replace=False)
     syn["training_set"] = score_synthesis(test_points(ds, train_pick), ctx)
     st.lap("synthesis_training_set", t0)
+    if args.synthesis_seeds > 1:  # the seed spread's yardstick: the data's own spread
+        t0 = time.perf_counter()
+        syn["training_set"]["draws"] = reference_draws(
+            test_points(ds, ds.train_shapes), ctx.test, n, target_cov=TARGET_COV)
+        st.lap("synthesis_training_set_draws", t0)
     t0 = time.perf_counter()
     ae, info, trained = get_shape_ae(ds, args.category, args.train_baselines,
                                      args.baseline_seconds,
@@ -850,6 +887,36 @@ def spec_view(r: dict) -> dict:
     return out
 
 
+def merge_seeds(full: dict, seeds: dict, seeds_command: str) -> dict:
+    """A full evaluation's result (its JSON's "details") with a seeds run's spreads merged into
+    its synthesis section: each PSN's "seeds" and the training set's "draws". The seeds run must
+    be of the same category, bundle and dataset, and its first seed set must reproduce the full
+    run's table (same engine), or the merged block would mix two measurements."""
+    for key in ("category", "weights", "dataset_hash"):
+        if full.get(key) != seeds.get(key):
+            raise ValueError(f"seeds run and full run differ in {key}: "
+                             f"{seeds.get(key)!r} vs {full.get(key)!r}")
+    f_syn, s_syn = full.get("synthesis", {}), seeds.get("synthesis", {})
+    merged = [k for k, v in s_syn.items() if "seeds" in v]
+    if not merged:
+        raise ValueError("the seeds run has no seed spread (run it with --synthesis-seeds K > 1)")
+    for k in merged:
+        if k not in f_syn:
+            raise ValueError(f"the full run has no synthesis row for {k}")
+        for key in SPREAD_KEYS:
+            if not np.isclose(f_syn[k][key], s_syn[k][key]):
+                raise ValueError(f"{k}: the seeds run's first set gives {key} "
+                                 f"{s_syn[k][key]:g}, the full run {f_syn[k][key]:g}; "
+                                 "re-run the full evaluation on this engine first")
+    out = json.loads(json.dumps(full))
+    for k in merged:
+        out["synthesis"][k]["seeds"] = s_syn[k]["seeds"]
+    if "draws" in s_syn.get("training_set", {}):
+        out["synthesis"].setdefault("training_set", {})["draws"] = s_syn["training_set"]["draws"]
+    out["seeds_command"] = seeds_command
+    return out
+
+
 def command_line(args) -> str:
     parts = ["python -m weights_tools evaluate", f"--category {args.category}",
              f"--weights {args.weights}", f"--data {args.data}"]
@@ -865,6 +932,8 @@ def command_line(args) -> str:
         parts.append(f"--sections {args.sections}")
     if getattr(args, "synthesis_seeds", 1) > 1:
         parts.append(f"--synthesis-seeds {args.synthesis_seeds}")
+    if getattr(args, "merge_into", None):
+        parts.append(f"--merge-into {args.merge_into}")
     if args.train_baselines:
         parts.append("--train-baselines")
     if args.baseline_seconds != BASELINE_SECONDS:
@@ -906,6 +975,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    help="play each PSN's synthesis K times, round seeds offset by "
                    f"{SEED_STRIDE} each time, and report each figure's mean and spread (the "
                    "main table stays the first run's)")
+    p.add_argument("--merge-into", metavar="FULL.json",
+                   help="with --synthesis-seeds: merge this run's seed spreads (and the training "
+                   "set's draws) into a full evaluation's JSON, rewrite it, and with --report "
+                   "render its block from the merged result")
     p.add_argument("--workers", type=int, default=default_workers(),
                    help="processes playing the suggestion rounds (default: the CPU count, at "
                    "most 4; 1 plays them in this process)")
@@ -914,6 +987,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 def main(argv: list[str]) -> int:
     args = parse(argv)
+    if args.merge_into and (args.synthesis_seeds < 2 or not Path(args.merge_into).is_file()):
+        print("evaluate: --merge-into needs --synthesis-seeds K > 1 and an existing full "
+              f"evaluation JSON ({args.merge_into})", file=sys.stderr)
+        return 2
     try:
         result = run(args)
     except (engine_weights.WeightsError, FileNotFoundError) as exc:
@@ -925,6 +1002,16 @@ def main(argv: list[str]) -> int:
         Path(args.json).write_text(text + "\n")
     else:
         print(text)
+    if args.merge_into:
+        try:
+            result = merge_seeds(json.loads(Path(args.merge_into).read_text())["details"],
+                                 result, command_line(args))
+        except (ValueError, KeyError) as exc:
+            print(f"evaluate: cannot merge into {args.merge_into}: {exc}", file=sys.stderr)
+            return 2
+        Path(args.merge_into).write_text(json.dumps(spec_view(result), indent=1,
+                                                    default=float) + "\n")
+        log(f"merged the seed spreads into {args.merge_into}")
     if args.report:
         only_models = not any(k in result for k in ("diversity", "synthesis", "placement"))
         update_results(Path(args.results), args.category + (" models" if only_models else ""),
