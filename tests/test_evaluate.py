@@ -271,6 +271,10 @@ def test_report_replaces_only_its_section(tmp_path):
     assert "cimle pairwise CD > cGAN's: met" in text and "cddpm pairwise CD" in text
     R.update_results(path, "guitar", r)
     assert "<!-- eval:guitar:end -->" in path.read_text() and "keep me" in path.read_text()
+    assert "not the bundle's own" not in path.read_text()
+    # measured on data other than the bundle's training data: the block says so
+    R.update_results(path, "guitar", {**r, "dataset_hash": "a" * 64, "trained_on_hash": "b" * 64})
+    assert f"trained on dataset hash `{'b' * 12}`" in path.read_text()
 
 
 WEIGHTS = ROOT / "diverse_parts" / "weights" / "chair"

@@ -111,6 +111,13 @@ def render_section(category: str, r: dict) -> str:
          f"Regenerate: `{cmd}` ({r['n']} items per section; weights `{r['weights']}`, data "
          f"`{r['data']}`, dataset hash `{str(r.get('dataset_hash'))[:12]}`). "
          f"{run_time(r['timings_s'], r.get('workers'))}", ""]
+    trained = r.get("trained_on_hash")
+    if trained and r.get("dataset_hash") and trained != r["dataset_hash"]:
+        # The same generator and seed on another machine can give other voxels (floating-point
+        # differences at part boundaries): say so, since the figures then are not the manifest's.
+        L += [f"**The data is not the bundle's own:** the bundle was trained on dataset hash "
+              f"`{trained[:12]}`, these figures were measured on `{r['dataset_hash'][:12]}` "
+              "(the same generator and seed, regenerated).", ""]
     div = r.get("diversity")
     if div:
         L += ["### Suggestion diversity (paper Table 1)", "",

@@ -759,6 +759,7 @@ def run(args) -> dict:
     result: dict = {"category": args.category, "n": int(n), "psns": psns,
                     "weights": str(args.weights), "data": str(args.data),
                     "dataset_hash": ds.meta.get("hash"), "bundle": session.manifest.get("name"),
+                    "trained_on_hash": session.manifest.get("dataset_hash"),
                     "command": command_line(args)}
     result["rules"] = {"max_overlap": MAX_OVERLAP, "box_tolerance": BOX_TOLERANCE,
                        "misplaced_translation": MISPLACED_T, "misplaced_scale": MISPLACED_S}
