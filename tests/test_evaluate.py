@@ -254,6 +254,17 @@ def test_merge_seeds_refuses_another_dataset_or_engine():
         E.merge_seeds(full, moved, "cmd")
 
 
+def test_run_time_gives_the_tables_and_the_model_metrics_apart():
+    t = {"total": 1563.0, "models": 467.0, "diversity_cimle": 72.0}
+    line = R.run_time(t, workers=2)
+    assert line.startswith("Evaluation time 26.1 min") and "2 processes" in line
+    assert "18.3 min for the paper's tables" in line and "7.8 min for the model metrics" in line
+    # baseline training is not the evaluation's own time
+    line = R.run_time({**t, "total": 1563.0 + 360.0, "baseline_training": 360.0})
+    assert "Evaluation time 26.1 min" in line and "Plus 6.0 min training" in line
+    assert "model metrics" not in R.run_time({"total": 60.0})
+
+
 def test_report_replaces_only_its_section(tmp_path):
     path = tmp_path / "RESULTS.md"
     path.write_text("# Results\n\nkeep me\n\n<!-- eval:chair:begin -->\nold\n"

@@ -93,14 +93,19 @@ def check_targets(r: dict) -> list[str]:
 
 
 def run_time(t: dict, workers: int | None = None) -> str:
-    """The evaluation's own wall time; baseline training (done once per dataset and budget,
-    then cached) is stated apart."""
+    """The evaluation's own wall time, with issue 8's tables and issue 4's model metrics (separate
+    sections) each given; baseline training (done once per dataset and budget, then cached) is
+    stated apart."""
     train = t.get("baseline_training", 0.0)
-    out = (f"Evaluation time {(t['total'] - train) / 60:.1f} min on this machine "
-           f"({os.cpu_count()} CPU cores")
+    own = t["total"] - train
+    out = (f"Evaluation time {own / 60:.1f} min on this machine ({os.cpu_count()} CPU cores")
     out += f", rounds played by {workers} processes)" if workers and workers > 1 else ")"
+    models = t.get("models")
+    if models and own - models > 0:
+        out += (f": {(own - models) / 60:.1f} min for the paper's tables (diversity, synthesis, "
+                f"placement) and {models / 60:.1f} min for the model metrics")
     if train:
-        out += f", plus {train / 60:.1f} min training the whole-shape baseline in this run"
+        out += f". Plus {train / 60:.1f} min training the whole-shape baseline in this run"
     return out + "."
 
 
