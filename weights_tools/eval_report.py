@@ -109,6 +109,13 @@ def run_time(t: dict, workers: int | None = None) -> str:
     return out + "."
 
 
+SPREAD_FORMATS = (("cov_pct", ".1f"), ("mmd_e3", ".3f"), ("jsd_e2", ".3f"), ("nna_pct", ".1f"))
+
+
+def _mean_sd_cells(spread: dict, formats) -> list[str]:
+    return [f"{spread[key]['mean']:{fmt}} +- {spread[key]['sd']:{fmt}}" for key, fmt in formats]
+
+
 def render_section(category: str, r: dict) -> str:
     rules = r.get("rules", {})
     cmd = r.get("command", "")
@@ -198,15 +205,12 @@ def render_section(category: str, r: dict) -> str:
                   "| method | COV % | MMD x10^3 | JSD x10^2 | 1-NNA % | COV values |",
                   "|---|---|---|---|---|---|"]
             for k, v in spread.items():
-                cells = [f"{v[key]['mean']:{fmt}} +- {v[key]['sd']:{fmt}}" for key, fmt in
-                         (("cov_pct", ".1f"), ("mmd_e3", ".3f"), ("jsd_e2", ".3f"),
-                          ("nna_pct", ".1f"))]
+                cells = _mean_sd_cells(v, SPREAD_FORMATS)
                 vals = ", ".join(f"{x:.0f}" for x in v["cov_pct"]["values"])
                 L.append(f"| {k} | {' | '.join(cells)} | {vals} |")
             dr = syn.get("training_set", {}).get("draws")
             if dr:
-                cells = [f"{dr[key]['mean']:{fmt}} +- {dr[key]['sd']:{fmt}}" for key, fmt in
-                         (("cov_pct", ".1f"), ("mmd_e3", ".3f"), ("jsd_e2", ".3f"))]
+                cells = _mean_sd_cells(dr, SPREAD_FORMATS[:3])  # no 1-NNA: no within-set matrix
                 L.append(f"| training_set, {dr['draws']} draws | {' | '.join(cells)} | - | "
                          f"5-95 %: {dr['cov_pct']['p5']:.0f}-{dr['cov_pct']['p95']:.0f} |")
                 L += ["", f"The last row is the yardstick for the spread: {dr['draws']} random "

@@ -407,6 +407,7 @@ class SynthContext:
     copy_threshold: float
     test_nn: np.ndarray
     nna_ref: np.ndarray | None = None
+    train_full: np.ndarray | None = None  # every training shape's SURFACE_POINTS points
 
 
 SEED_STRIDE = 1000  # round seeds of the j-th extra synthesis run: k + 1000 j (k: the shape's rank)
@@ -465,7 +466,8 @@ def synth_context(ds, test_shapes: np.ndarray, seed: int = 0) -> SynthContext:
     train_desc = density(train_full)
     test_s = M.subsample_sets(test, NOVELTY_POINTS, seed)
     nn = novelty_matrix(test_s, train, density(test), train_desc).min(1)
-    return SynthContext(test, train, train_desc, float(np.percentile(nn, COPY_PERCENTILE)), nn)
+    return SynthContext(test, train, train_desc, float(np.percentile(nn, COPY_PERCENTILE)), nn,
+                        train_full=train_full)
 
 
 def score_synthesis(gen: np.ndarray, ctx: SynthContext, seed: int = 0) -> dict:
@@ -850,7 +852,7 @@ def synthesis_section(st: RunState) -> dict:
     if args.synthesis_seeds > 1:  # the seed spread's yardstick: the data's own spread
         t0 = time.perf_counter()
         syn["training_set"]["draws"] = reference_draws(
-            test_points(ds, ds.train_shapes), ctx.test, n, target_cov=TARGET_COV)
+            ctx.train_full, ctx.test, n, target_cov=TARGET_COV)
         st.lap("synthesis_training_set_draws", t0)
     t0 = time.perf_counter()
     ae, info, trained = get_shape_ae(ds, args.category, args.train_baselines,
@@ -1006,7 +1008,7 @@ def main(argv: list[str]) -> int:
     if args.merge_into:
         try:
             result = merge_seeds(json.loads(Path(args.merge_into).read_text())["details"],
-                                 result, command_line(args))
+                                 result, result["command"])
         except (ValueError, KeyError) as exc:
             print(f"evaluate: cannot merge into {args.merge_into}: {exc}", file=sys.stderr)
             return 2
