@@ -527,9 +527,9 @@ def test_reconstruction_stage_keeps_the_encoder_and_improves_the_decoder(tmp_pat
 
 
 def test_placed_decoder_occupancy_is_the_decoder_read_through_the_placement():
-    """At identity placement it is the decoder's own 64^3 occupancy; at (s, t) a shape-grid
-    centre x is occupied exactly when the decoder says so at (x - t) / s, and nothing lies
-    outside the part's box."""
+    """Read at every centre: at identity placement it is the decoder's own occupancy; at
+    (s, t) a shape-grid centre x is occupied exactly when the decoder says so at (x - t) / s,
+    and nothing lies outside the part's box."""
     from weights_tools.train_pcn import placed_decoder_occupancy
 
     torch.manual_seed(0)
@@ -541,11 +541,35 @@ def test_placed_decoder_occupancy_is_the_decoder_read_through_the_placement():
     pts = frames.grid_centres(res)
     with torch.no_grad():
         own = dec(pts[None].expand(2, -1, -1), z, rec) >= 0
-        same = placed_decoder_occupancy(dec, z, rec, torch.ones(2), torch.zeros(2, 3), res)
+        same = placed_decoder_occupancy(dec, z, rec, torch.ones(2), torch.zeros(2, 3), res,
+                                        dense=True)
         assert torch.equal(same.reshape(2, -1), own)
         s, t = torch.tensor([0.5, 0.25]), torch.tensor([[0.25, 0.0, -0.1], [0.0, 0.2, 0.0]])
-        got = placed_decoder_occupancy(dec, z, rec, s, t, res).reshape(2, -1)
+        got = placed_decoder_occupancy(dec, z, rec, s, t, res, dense=True).reshape(2, -1)
         q = frames.unplace_points(pts[None].expand(2, -1, -1), s, t)
         inside = (q.abs() <= 0.5).all(-1)
         want = (dec(q, z, rec) >= 0) & inside
     assert torch.equal(got, want) and got.any() and not got[~inside].any()
+
+
+@pytest.mark.parametrize("category, label", [("chair", "legs"), ("airplane", "wings")])
+def test_coarse_to_fine_read_is_the_dense_read_on_shipped_decoders(category, label):
+    """The add-on meshes, and the evaluation scores, the shipped implicit decoder's field read
+    coarse to fine; on thin parts (chair legs, wings), in their own box and placed in the shape
+    box, that read must give the voxels that reading every centre gives (session 18 found the
+    16^3 read losing a quarter of a leg's voxels)."""
+    from diverse_parts.engine.session import Session
+    from weights_tools.train_pcn import decoder_occupancy
+
+    se = Session(category)
+    lab = se.labels.index(label)
+    z, _, (s, t) = se.prior.sample_placed(3, torch.Generator().manual_seed(0), label=lab)
+    models = se.models
+    with torch.no_grad():
+        rec = torch.sigmoid(models.autoencoder.decode(z))
+        for placement in (None, (s, t)):
+            c2f = decoder_occupancy(models.decoder, z, rec, 64, placement=placement)
+            dense = decoder_occupancy(models.decoder, z, rec, 64, placement=placement,
+                                      dense=True)
+            assert dense.sum() > 100 * len(z)  # real parts, not empty fields
+            assert int((c2f != dense).sum()) <= 2 * len(z)

@@ -31,6 +31,8 @@ import torch
 import torch.nn.functional as F
 
 from diverse_parts.engine import frames, weights
+from diverse_parts.engine.extract import evaluate_coarse_to_fine
+from diverse_parts.engine.pipeline import reconstruction_hint
 from diverse_parts.engine.models.config import (AutoencoderConfig, DecoderTrainConfig,
                                                 ImplicitConfig, LocalizerConfig, PCNTrainConfig)
 from diverse_parts.engine.models.implicit import ImplicitDecoder
@@ -269,25 +271,56 @@ def _batches(idx: np.ndarray, bs: int, seed: int, epoch: int) -> list[np.ndarray
 
 # ----------------------------------------------------------------------------- PCN stage
 @torch.no_grad()
-def placed_decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, s: torch.Tensor,
-                             t: torch.Tensor, res: int, chunk: int = 65536) -> torch.Tensor:
-    """Bool ``[B, 1, res, res, res]``: the implicit decoder's part (latents ``z``, voxel prior
-    ``rec``) placed by (s, t), read at the shape grid's voxel centres: the part a suggestion's
-    mesh is, at the placement it is shown at. Only centres inside the part's box are decoded."""
+def decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, res: int,
+                      placement: tuple[torch.Tensor, torch.Tensor] | None = None,
+                      dense: bool = False, chunk: int = 65536) -> torch.Tensor:
+    """Bool ``[B, 1, res, res, res]``: the implicit decoder's part (latents ``z``, PCN
+    reconstructions ``rec [B, 1, 32, 32, 32]``) at a ``res``^3 grid's voxel centres, in the
+    part's own box or, with ``placement`` = (s [B], t [B, 3]), placed in the shape box (the
+    part a suggestion's mesh is, at the placement it is shown at; nothing outside the part's
+    box).
+
+    By default the field is read coarse to fine as the add-on meshes it
+    (``extract.evaluate_coarse_to_fine``, hinted by the reconstruction): about a tenth of the
+    points, and on the shipped decoders the same voxels as reading every centre (``dense``;
+    tested)."""
     pts = frames.grid_centres(res, device=z.device)
-    out = torch.zeros(len(z), res ** 3, dtype=torch.bool, device=z.device)
     terms = dec.latent_terms(z)
     prior = dec.prior_volume(rec) if dec.cfg.voxel_prior else None
-    q = frames.unplace_points(pts[None].expand(len(z), -1, -1), s, t)
-    inside = (q.abs() <= 0.5).all(-1)
+    out = torch.zeros(len(z), res ** 3, dtype=torch.bool, device=z.device)
+    # the reconstruction where the part is, for the coarse-to-fine read's hint
+    hint_vol = rec if rec is None or placement is None else frames.place_volume(
+        rec.float(), placement[0], placement[1], res)
     for b in range(len(z)):
-        m = inside[b].nonzero()[:, 0]
         tb = [zt[b:b + 1] for zt in terms]
         pb = None if prior is None else prior[b:b + 1]
-        for c in range(0, len(m), chunk):
-            mc = m[c:c + chunk]
-            out[b, mc] = dec.forward_terms(q[b:b + 1, mc], tb, prior=pb)[0] >= 0
+
+        def logits(x: torch.Tensor) -> torch.Tensor:
+            """Decoder logits at shape-box points ``x [m, 3]`` (-inf outside the part's box)."""
+            q = x if placement is None else frames.unplace_points(
+                x[None], placement[0][b:b + 1], placement[1][b:b + 1])[0]
+            val = torch.full((len(q),), -torch.inf, device=z.device)
+            m = (q.abs() <= 0.5).all(-1).nonzero()[:, 0]
+            for c in range(0, len(m), chunk):
+                mc = m[c:c + chunk]
+                val[mc] = dec.forward_terms(q[None, mc], tb, prior=pb)[0]
+            return val
+
+        if dense:
+            out[b] = logits(pts) >= 0
+            continue
+        values, _ = evaluate_coarse_to_fine(
+            lambda x: torch.sigmoid(logits(torch.from_numpy(
+                np.ascontiguousarray(x, dtype=np.float32)).to(z.device))).cpu().numpy(),
+            res, hint=None if hint_vol is None else reconstruction_hint(hint_vol[b:b + 1]))
+        out[b] = torch.from_numpy(values.reshape(-1) >= 0.5).to(z.device)
     return out.reshape(len(z), 1, res, res, res)
+
+
+def placed_decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, s: torch.Tensor,
+                             t: torch.Tensor, res: int, dense: bool = False) -> torch.Tensor:
+    """``decoder_occupancy`` placed by (s, t) in the shape box."""
+    return decoder_occupancy(dec, z, rec, res, placement=(s, t), dense=dense)
 
 
 @torch.no_grad()
@@ -311,7 +344,8 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
     (``placed_decoder_occupancy``), so ``placed_iou`` and ``placed_iou_gt_placement`` are
     that, and the reconstruction's figures move to ``placed_iou_voxel`` and
     ``placed_iou_gt_placement_voxel``. Only for the assembly-aware head as placed (refined):
-    decoding costs ~0.3 s a part; the other heads' ``*placed_iou`` stay voxel figures.
+    decoding a part costs about what meshing it does; the other heads' ``*placed_iou`` stay
+    voxel figures.
 
     ``labels`` (each part's label name, indexed like the dataset's parts): also ``by_label``,
     the shipped head's figures per label (which parts the rest of their shape places badly).
@@ -350,7 +384,7 @@ def evaluate_placement(ae, loc_aware, loc_geo, data: PartData, idx: np.ndarray, 
                                    gt64).cpu())
             acc[key][3].append(iou(binarize(frames.place_volume(rec, s_hat, t_hat, RES)),
                                    gt32).cpu())
-            if decoder is not None and key == "":  # ~0.3 s a part: the head that ships
+            if decoder is not None and key == "":  # the head that ships
                 acc[key][4].append(iou(placed_decoder_occupancy(decoder, z, rec, s_hat, t_hat,
                                                                 r64), gt64).cpu())
         part64 = torch.from_numpy(_unpack(data.part64[i], r64)[:, None]).float().to(device)
@@ -712,18 +746,16 @@ def _coarse_targets(data: PartData, res: int) -> torch.Tensor:
 
 @torch.no_grad()
 def evaluate_decoder(dec, z: torch.Tensor, data: PartData, idx: np.ndarray, device,
-                     chunk: int = 65536, priors: torch.Tensor | None = None) -> float:
-    """Mean IoU of the decoder at the 64^3 voxel centres (threshold 0.5) vs the GT part grid."""
+                     priors: torch.Tensor | None = None, dense: bool = False) -> float:
+    """Mean IoU of the decoder at the 64^3 voxel centres (threshold 0.5) vs the GT part grid
+    (read coarse to fine unless ``dense``: ``decoder_occupancy``)."""
     dec.eval()
-    pts = frames.grid_centres(data.res64).to(device)
     ious = []
     for p in idx:
-        gt = torch.from_numpy(_unpack(data.part64[p:p + 1], data.res64).reshape(-1))
-        terms = dec.latent_terms(z[p:p + 1].to(device))
-        prior = None if priors is None else dec.prior_volume(priors[p:p + 1].float().to(device))
-        pred = torch.cat([dec.forward_terms(pts[None, a:a + chunk], terms, prior=prior)[0] >= 0
-                          for a in range(0, pts.shape[0], chunk)]).cpu()
-        ious.append(iou(pred[None], gt[None]))
+        gt = torch.from_numpy(_unpack(data.part64[p:p + 1], data.res64).reshape(1, -1))
+        rec = None if priors is None else priors[p:p + 1].float().to(device)
+        pred = decoder_occupancy(dec, z[p:p + 1].to(device), rec, data.res64, dense=dense)
+        ious.append(iou(pred.reshape(1, -1).cpu(), gt))
     return float(torch.cat(ious).mean())
 
 

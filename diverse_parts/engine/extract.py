@@ -22,6 +22,12 @@ FieldFn = Callable[[np.ndarray], np.ndarray]  # points [M, 3] -> occupancy proba
 
 _BOX_LO, _BOX_HI = (-0.5,) * 3, (0.5,) * 3
 
+# The first grid read. At 16^3 a wing or a chair leg is under a cell thick, and even hinted and
+# with a margin at every level the 64^3 read of the shipped airplane decoder's test parts
+# differed from reading every centre in 191 voxels of 40 parts; from 32^3, in 1 (session 18,
+# docs/RESULTS.md), at about a fifth of the dense points.
+COARSE = 32
+
 # A decoded part sometimes comes out fragmented: a main slab plus small floating blobs, detached
 # specks near an airplane tail or a wing tip. Occupied components (26-connected voxels) smaller
 # than this fraction of the part's largest component are dropped before meshing. It is a
@@ -32,7 +38,7 @@ MIN_COMPONENT_FRACTION = 0.05
 _CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
 
 
-def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 16,
+def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = COARSE,
                             level: float = 0.5, band: int = 1, hint: np.ndarray | None = None
                             ) -> tuple[np.ndarray, dict]:
     """Field values on a ``resolution``^3 grid over the part box [-0.5, 0.5]^3.
@@ -64,11 +70,11 @@ def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 
         near |= (values > 0.5 * level) & ~inside
         if hint is not None and res == coarse:
             near |= hint & ~inside
-        if res * 2 < resolution:
-            # one more cell of margin, except before the last level: a smooth field's finest
-            # surface stays within the band found at the level above it (checked against dense
-            # evaluation on test parts: no voxel differs)
-            near = ndimage.binary_dilation(near, iterations=1)
+        # one more cell of margin, before the last level too: the trained decoders' fields are
+        # not smooth at a cell's scale, and without it the 64^3 read of real test parts lost
+        # up to a quarter of a chair leg's voxels (session 18: chair decoder IoU 0.793 dense,
+        # 0.785 read so)
+        near = ndimage.binary_dilation(near, iterations=1)
         res *= 2
         fine = values.repeat(2, 0).repeat(2, 1).repeat(2, 2)
         fine_near = near.repeat(2, 0).repeat(2, 1).repeat(2, 2)
@@ -116,7 +122,7 @@ def drop_small_components(values: np.ndarray, level: float = 0.5,
     return out, stats
 
 
-def extract_part_mesh(field: FieldFn, resolution: int = 64, coarse: int = 16,
+def extract_part_mesh(field: FieldFn, resolution: int = 64, coarse: int = COARSE,
                       level: float = 0.5, hint: np.ndarray | None = None,
                       min_component_fraction: float = MIN_COMPONENT_FRACTION
                       ) -> tuple[np.ndarray, np.ndarray, dict]:

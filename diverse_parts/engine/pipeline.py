@@ -28,7 +28,7 @@ import torch
 from . import frames
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
 from .contact import ContactField, snap
-from .extract import extract_part_mesh
+from .extract import COARSE, extract_part_mesh
 from .meshing import MeshingError
 from .models.pcn import prepare_volume
 from .models.placement_sampler import apply_residual
@@ -303,6 +303,14 @@ def label_spread_order(ranking: list[int], passing: int, names: Sequence[str],
         yield q, ranking[q]
 
 
+def reconstruction_hint(vox: torch.Tensor, coarse: int = COARSE) -> np.ndarray:
+    """Bool ``[coarse]^3``: the coarse cells the voxel reconstruction ``vox [1, 1, r, r, r]``
+    puts anything in, refined even where the implicit field's coarse samples miss a thin part
+    (``extract.evaluate_coarse_to_fine``'s hint)."""
+    k = vox.shape[-1] // coarse
+    return (torch.nn.functional.max_pool3d(vox.float(), k)[0, 0] >= HINT_LEVEL).cpu().numpy()
+
+
 @torch.no_grad()
 def mesh_latent(models: Models, z: torch.Tensor, resolution: int,
                 vox: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -311,9 +319,7 @@ def mesh_latent(models: Models, z: torch.Tensor, resolution: int,
     terms = models.decoder.latent_terms(z[None])
     if vox is None:
         vox = torch.sigmoid(models.autoencoder.decode(z[None]))  # the PCN's 32^3 reconstruction
-    # coarse cells (16^3) the voxel reconstruction puts anything in: refined even where the
-    # implicit field's coarse samples miss a thin part
-    hint = (torch.nn.functional.max_pool3d(vox, 2)[0, 0] >= HINT_LEVEL).numpy()
+    hint = reconstruction_hint(vox)
 
     prior = models.decoder.prior_volume(vox) if models.decoder.cfg.voxel_prior else None
 
