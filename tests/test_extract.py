@@ -56,15 +56,15 @@ def test_hint_recovers_a_part_thinner_than_a_coarse_cell():
         return 1.0 / (1.0 + np.exp(-(0.012 - d) * 400.0))
 
     dense = field(voxel_centers(64, (-0.5,) * 3, (0.5,) * 3).reshape(-1, 3)).reshape((64,) * 3)
-    plain, _ = evaluate_coarse_to_fine(field, 64, coarse=16)
+    plain, _ = evaluate_coarse_to_fine(field, 64)
     hint = np.zeros((16,) * 3, bool)
     hint[8, 8, :] = True  # the coarse cells the rod runs through
-    hinted, stats = evaluate_coarse_to_fine(field, 64, coarse=16, hint=hint)
+    hinted, stats = evaluate_coarse_to_fine(field, 64, hint=hint)
     assert (dense > 0.5).sum() > 0 and (plain > 0.5).sum() < (dense > 0.5).sum()
     assert ((hinted > 0.5) == (dense > 0.5)).all()
     assert stats["points_evaluated"] < 64 ** 3 / 4
     with pytest.raises(ValueError):
-        evaluate_coarse_to_fine(field, 64, coarse=16, hint=np.zeros((8,) * 3, bool))
+        evaluate_coarse_to_fine(field, 64, hint=np.zeros((8,) * 3, bool))
 
 
 def _box_sdf(p, centre, half):

@@ -22,11 +22,7 @@ FieldFn = Callable[[np.ndarray], np.ndarray]  # points [M, 3] -> occupancy proba
 
 _BOX_LO, _BOX_HI = (-0.5,) * 3, (0.5,) * 3
 
-# The first grid read. At 16^3 a wing or a chair leg is under a cell thick, and even hinted and
-# with a margin at every level the 64^3 read of the shipped airplane decoder's test parts
-# differed from reading every centre in 191 voxels of 40 parts; from 32^3, in 1 (session 18,
-# docs/RESULTS.md), at about a fifth of the dense points.
-COARSE = 32
+COARSE = 16  # the first grid read
 
 # A decoded part sometimes comes out fragmented: a main slab plus small floating blobs, detached
 # specks near an airplane tail or a wing tip. Occupied components (26-connected voxels) smaller
@@ -68,12 +64,15 @@ def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 
         # raise the field there, so uncertain outside cells are refined too (inside cells
         # away from the surface are certain: refining them only costs time).
         near |= (values > 0.5 * level) & ~inside
-        if hint is not None and res == coarse:
-            near |= hint & ~inside
-        # one more cell of margin, before the last level too: the trained decoders' fields are
-        # not smooth at a cell's scale, and without it the 64^3 read of real test parts lost
-        # up to a quarter of a chair leg's voxels (session 18: chair decoder IoU 0.793 dense,
-        # 0.785 read so)
+        # The hint's cells, and one more cell of margin, are refined at every level: the
+        # trained decoders' fields are not smooth at a cell's scale, and with the hint at the
+        # coarse level only and no margin before the last one, the 64^3 read of the shipped
+        # decoders' test parts lost up to a quarter of a chair leg's voxels (session 18: chair
+        # decoder IoU 0.785 against 0.793 read at every centre; with both, no voxel of 80
+        # chair and airplane test parts differs).
+        if hint is not None:
+            k = res // coarse
+            near |= hint.repeat(k, 0).repeat(k, 1).repeat(k, 2) & ~inside
         near = ndimage.binary_dilation(near, iterations=1)
         res *= 2
         fine = values.repeat(2, 0).repeat(2, 1).repeat(2, 2)
