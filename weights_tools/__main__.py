@@ -11,6 +11,7 @@ COMMANDS = {
     "preview": "weights_tools.preview",
     "evaluate": "weights_tools.evaluate",
     "figures": "weights_tools.figures",
+    "decoder-read": "weights_tools.decoder_read",
 }
 
 

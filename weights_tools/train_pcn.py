@@ -273,7 +273,8 @@ def _batches(idx: np.ndarray, bs: int, seed: int, epoch: int) -> list[np.ndarray
 @torch.no_grad()
 def decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, res: int,
                       placement: tuple[torch.Tensor, torch.Tensor] | None = None,
-                      dense: bool = False, chunk: int = 65536) -> torch.Tensor:
+                      dense: bool = False, chunk: int = 65536, stats: dict | None = None
+                      ) -> torch.Tensor:
     """Bool ``[B, 1, res, res, res]``: the implicit decoder's part (latents ``z``, PCN
     reconstructions ``rec [B, 1, 32, 32, 32]``) at a ``res``^3 grid's voxel centres, in the
     part's own box or, with ``placement`` = (s [B], t [B, 3]), placed in the shape box (the
@@ -283,7 +284,7 @@ def decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, res: int,
     By default the field is read coarse to fine as the add-on meshes it
     (``extract.evaluate_coarse_to_fine``, hinted by the reconstruction): about a tenth of the
     points, and on the shipped decoders the same voxels as reading every centre (``dense``;
-    tested)."""
+    tested). ``stats``: gets ``points_evaluated`` (decoder points read) added to it."""
     pts = frames.grid_centres(res, device=z.device)
     terms = dec.latent_terms(z)
     prior = dec.prior_volume(rec) if dec.cfg.voxel_prior else None
@@ -308,12 +309,16 @@ def decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, res: int,
 
         if dense:
             out[b] = logits(pts) >= 0
-            continue
-        values, _ = evaluate_coarse_to_fine(
-            lambda x: torch.sigmoid(logits(torch.from_numpy(
-                np.ascontiguousarray(x, dtype=np.float32)).to(z.device))).cpu().numpy(),
-            res, hint=None if hint_vol is None else reconstruction_hint(hint_vol[b:b + 1]))
-        out[b] = torch.from_numpy(values.reshape(-1) >= 0.5).to(z.device)
+            read = len(pts)
+        else:
+            values, st = evaluate_coarse_to_fine(
+                lambda x: torch.sigmoid(logits(torch.from_numpy(
+                    np.ascontiguousarray(x, dtype=np.float32)).to(z.device))).cpu().numpy(),
+                res, hint=None if hint_vol is None else reconstruction_hint(hint_vol[b:b + 1]))
+            out[b] = torch.from_numpy(values.reshape(-1) >= 0.5).to(z.device)
+            read = st["points_evaluated"]
+        if stats is not None:
+            stats["points_evaluated"] = stats.get("points_evaluated", 0) + int(read)
     return out.reshape(len(z), 1, res, res, res)
 
 
