@@ -282,9 +282,9 @@ def decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, res: int,
     box).
 
     By default the field is read coarse to fine as the add-on meshes it
-    (``extract.evaluate_coarse_to_fine``, hinted by the reconstruction): about a tenth of the
-    points, and on the shipped decoders the same voxels as reading every centre (``dense``;
-    tested). ``stats``: gets ``points_evaluated`` (decoder points read) added to it."""
+    (``extract.evaluate_coarse_to_fine``, hinted by the reconstruction): a tenth to a fifth of
+    the points, and on the shipped decoders the same voxels as reading every centre
+    (``dense``; tested, and ``python -m weights_tools decoder-read``). ``stats``: gets ``points_evaluated`` (decoder points read) added to it."""
     pts = frames.grid_centres(res, device=z.device)
     terms = dec.latent_terms(z)
     prior = dec.prior_volume(rec) if dec.cfg.voxel_prior else None

@@ -42,8 +42,8 @@ def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = 
     Returns (values float32 [R, R, R], stats) where stats counts the points evaluated.
     ``resolution`` must be ``coarse`` times a power of two. ``hint``: optional bool
     ``[coarse]^3`` of cells that may hold the part even where the coarse field says empty (the
-    PCN's voxel reconstruction): parts thinner than a coarse cell (a guitar neck, chair legs)
-    otherwise lose whatever falls between the coarse centres.
+    PCN's voxel reconstruction), refined at every level: parts thinner than a coarse cell (a
+    guitar neck, chair legs) otherwise lose whatever falls between the coarse centres.
     """
     if hint is not None and hint.shape != (coarse,) * 3:
         raise ValueError(f"hint must be {coarse}^3, got {hint.shape}")
