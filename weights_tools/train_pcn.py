@@ -284,13 +284,14 @@ def decoder_occupancy(dec, z: torch.Tensor, rec: torch.Tensor, res: int,
     By default the field is read coarse to fine as the add-on meshes it
     (``extract.evaluate_coarse_to_fine``, hinted by the reconstruction): a tenth to a fifth of
     the points, and on the shipped decoders the same voxels as reading every centre
-    (``dense``; tested, and ``python -m weights_tools decoder-read``). ``stats``: gets ``points_evaluated`` (decoder points read) added to it."""
+    (``dense``; tested, and ``python -m weights_tools decoder-read``). ``stats``: gets
+    ``points_evaluated`` (decoder points read) added to it."""
     pts = frames.grid_centres(res, device=z.device)
     terms = dec.latent_terms(z)
     prior = dec.prior_volume(rec) if dec.cfg.voxel_prior else None
     out = torch.zeros(len(z), res ** 3, dtype=torch.bool, device=z.device)
-    # the reconstruction where the part is, for the coarse-to-fine read's hint
-    hint_vol = rec if rec is None or placement is None else frames.place_volume(
+    # the reconstruction where the part is, for the coarse-to-fine read's hint (unused when dense)
+    hint_vol = rec if dense or rec is None or placement is None else frames.place_volume(
         rec.float(), placement[0], placement[1], res)
     for b in range(len(z)):
         tb = [zt[b:b + 1] for zt in terms]
