@@ -30,6 +30,30 @@ def test_chamfer_matrix_matches_pairwise():
     assert np.allclose(np.diag(mat[:3]), 0, atol=1e-6)
 
 
+@pytest.mark.parametrize("proxy_kind", ["subsample", "reversed"])
+def test_chamfer_matrix_for_minima_keeps_every_row_and_column_minimum(proxy_kind):
+    # Clusters of shapes (noisy copies of 4 templates) so that minima are distinct and most
+    # pairs are far: the pruning drops them, and must never drop a row's or column's minimum.
+    rng = np.random.default_rng(7)
+    templates = rng.uniform(-0.5, 0.5, (4, 300, 3))
+    a = templates[rng.integers(0, 4, 14)] + rng.normal(0, 0.02, (14, 300, 3))
+    b = templates[rng.integers(0, 4, 11)] + rng.normal(0, 0.02, (11, 300, 3))
+    full = M.chamfer_matrix(a, b)
+    proxy = M.chamfer_matrix(M.subsample_sets(a, 40), M.subsample_sets(b, 40))
+    if proxy_kind == "reversed":  # the worst guide: candidates are the farthest pairs
+        proxy = -full
+    d = M.chamfer_matrix_for_minima(a, b, proxy, candidates=2, chunks=4, workers=2)
+    assert np.array_equal(d.argmin(1), full.argmin(1))
+    assert np.allclose(d.min(0), full.min(0), rtol=1e-12, atol=0)
+    kept = np.isfinite(d)
+    assert np.allclose(d[kept], full[kept], rtol=1e-12, atol=0)
+    bound = np.maximum(full.min(1)[:, None], full.min(0)[None])
+    assert (full[~kept] > bound[~kept]).all()
+    if proxy_kind == "subsample":
+        assert (~kept).sum() > kept.sum()  # a good guide prunes most pairs
+    assert M.coverage(d) == M.coverage(full) and M.mmd(d) == pytest.approx(M.mmd(full))
+
+
 def test_emd_identical_shifted_and_permuted():
     a = lattice(4)
     perm = np.random.default_rng(1).permutation(len(a))
