@@ -308,6 +308,10 @@ def render_section(category: str, r: dict) -> str:
         L += ["", "### Targets", ""] + check_targets(r)
     t = r["timings_s"]
     L += ["", "Timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in t.items())]
+    if any(k.startswith("workers_") for k in t):
+        L += ["", "`workers_*`: seconds the round-playing processes spent on that PSN's jobs "
+                  "(summed over them). They run beside each other and beside this process's "
+                  "own stages (the other entries), so the entries do not add up to the total."]
     return "\n".join(L) + "\n"
 
 

@@ -659,63 +659,90 @@ def default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
-def _worker_init(category: str, weights: str, data: str, bank: PartBank | None,
-                 threads: int) -> None:
+def _worker_init(category: str, weights: str, data: str, threads: int) -> None:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    _WORKER.update(ds=load_dataset(data), session=open_session(category, weights), bank=bank)
+    _WORKER.update(ds=load_dataset(data), session=open_session(category, weights))
 
 
-def _worker_rounds(psn: str, ranks: list[int], shapes: list[int]) -> list[dict]:
-    w = _WORKER
-    return psn_rounds(w["session"], w["ds"], np.asarray(shapes), psn, w["bank"], ranks)
+def _worker_rounds(psn: str, ranks: list[int], shapes: list[int], bank: PartBank
+                   ) -> tuple[list[dict], float]:
+    w, t0 = _WORKER, time.perf_counter()
+    out = psn_rounds(w["session"], w["ds"], np.asarray(shapes), psn, bank, ranks)
+    return out, time.perf_counter() - t0
 
 
 def _worker_synth(psn: str, ranks: list[int], shapes: list[int], offset: int = 0
-                  ) -> list[np.ndarray | None]:
-    w = _WORKER
-    return synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks, offset)
+                  ) -> tuple[list[np.ndarray | None], float]:
+    w, t0 = _WORKER, time.perf_counter()
+    out = synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks, offset)
+    return out, time.perf_counter() - t0
+
+
+class Pending:
+    """A PSN's rounds over the test shapes, queued: ``result()`` waits for them and gives them
+    back in test order; ``seconds`` is then the time the workers spent on them (they run in
+    parallel with each other and with this process's own stages)."""
+
+    def __init__(self, chunks: list[list[int]], futures: list, n: int,
+                 local: Callable[[], tuple[list, float]] | None = None):
+        self.chunks, self.futures, self.n, self.local = chunks, futures, n, local
+        self.seconds = 0.0
+
+    def result(self) -> list:
+        if self.local is not None:
+            out, self.seconds = self.local()
+            return out
+        out: list = [None] * self.n
+        for c, f in zip(self.chunks, self.futures):
+            values, sec = f.result()
+            self.seconds += sec
+            for r, v in zip(c, values):
+                out[r] = v
+        return out
 
 
 class Workers:
-    """Plays a PSN's rounds over the test shapes in ``n`` processes (or in this one for n = 1),
-    shapes interleaved between them, results back in test order."""
+    """Plays PSN rounds over the test shapes in ``n`` processes (or in this one for n = 1),
+    shapes interleaved between them. Jobs are queued as soon as they are known, so the workers
+    never wait for this process: its own stages (baselines, scoring) run beside them."""
 
-    def __init__(self, n: int, args, session, ds, bank: PartBank | None):
-        self.n, self.session, self.ds, self.bank = n, session, ds, bank
+    def __init__(self, n: int, args, session, ds):
+        self.n, self.session, self.ds = n, session, ds
         self.pool = None
         if n > 1:
             self.pool = ProcessPoolExecutor(
                 n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
-                initargs=(args.category, str(args.weights), str(args.data), bank, ROUND_THREADS))
+                initargs=(args.category, str(args.weights), str(args.data), ROUND_THREADS))
 
-    def _split(self, fn: Callable, local: Callable, psn: str, shapes: np.ndarray,
-               *extra) -> list:
+    def _submit(self, fn: Callable, local: Callable, psn: str, shapes: np.ndarray,
+                *extra) -> Pending:
         if self.pool is None:
-            with B.torch_threads(ROUND_THREADS):
-                return local(self.session, self.ds, shapes, psn, *extra)
+            def run_here() -> tuple[list, float]:
+                t0 = time.perf_counter()
+                with B.torch_threads(ROUND_THREADS):
+                    out = local(self.session, self.ds, shapes, psn, *extra)
+                return out, time.perf_counter() - t0
+            return Pending([], [], len(shapes), run_here)
         ranks = list(range(len(shapes)))
         chunks = [c for c in (ranks[w::self.n] for w in range(self.n)) if c]
         futs = [self.pool.submit(fn, psn, c, [int(shapes[r]) for r in c], *extra)
                 for c in chunks]
-        out: list = [None] * len(shapes)
-        for c, f in zip(chunks, futs):
-            for r, v in zip(c, f.result()):
-                out[r] = v
-        return out
+        return Pending(chunks, futs, len(shapes))
 
-    def rounds(self, psn: str, shapes: np.ndarray) -> list[dict]:
-        return self._split(_worker_rounds,
-                           lambda se, ds, sh, p: psn_rounds(se, ds, sh, p, self.bank), psn, shapes)
+    def rounds(self, psn: str, shapes: np.ndarray, bank: PartBank) -> Pending:
+        return self._submit(_worker_rounds,
+                            lambda se, ds, sh, p, b: psn_rounds(se, ds, sh, p, b),
+                            psn, shapes, bank)
 
-    def synth(self, psn: str, shapes: np.ndarray, offset: int = 0) -> list[np.ndarray | None]:
-        return self._split(_worker_synth,
-                           lambda se, ds, sh, p, off: synth_shapes(se, ds, sh, p, offset=off),
-                           psn, shapes, offset)
+    def synth(self, psn: str, shapes: np.ndarray, offset: int = 0) -> Pending:
+        return self._submit(_worker_synth,
+                            lambda se, ds, sh, p, off: synth_shapes(se, ds, sh, p, offset=off),
+                            psn, shapes, offset)
 
     def close(self) -> None:
         if self.pool is not None:
-            self.pool.shutdown()
+            self.pool.shutdown(cancel_futures=True)
             self.pool = None
 
 
@@ -734,10 +761,15 @@ class RunState:
     retr: B.Retrieval | None = None
     bank: PartBank | None = None
     workers: Workers | None = None
+    baseline: tuple | None = None  # the whole-shape baseline: (autoencoder, info, trained)
 
     def lap(self, name: str, t0: float) -> None:
         self.timings[name] = time.perf_counter() - t0
         log(f"{name}: {self.timings[name]:.1f} s")
+
+    def worker_time(self, name: str, pending: Pending) -> None:
+        self.timings[f"workers_{name}"] = pending.seconds
+        log(f"{name}: {pending.seconds:.1f} s of worker time")
 
 
 def run(args) -> dict:
@@ -767,27 +799,45 @@ def run(args) -> dict:
                        "misplaced_translation": MISPLACED_T, "misplaced_scale": MISPLACED_S}
     st = RunState(args, ds, session, psns, ds.test_shapes[:n], result, {})
     sections = set(args.sections.split(","))
-    suggesting = bool({"diversity", "synthesis"} & sections)
-    if suggesting:
+    if "synthesis" in sections:
+        # Before any round starts: a training run (no cached baseline) has the cores to itself,
+        # and its time is reported apart from the evaluation's.
         t0 = time.perf_counter()
-        st.retr = B.Retrieval(ds, session.models.autoencoder,
-                              max_per_shape=args.retrieval_pairs_per_shape)
-        st.lap("retrieval_index", t0)
-    if "diversity" in sections:
-        t0 = time.perf_counter()
-        st.bank = build_bank(ds)
-        result["thresholds"] = {"vd_cd": st.bank.vd_threshold, "vq_cd": st.bank.vq_threshold}
-        st.lap("part_bank", t0)
-    if suggesting:
-        st.workers = Workers(args.workers, args, session, ds, st.bank)
+        st.baseline = get_shape_ae(ds, args.category, args.train_baselines,
+                                   args.baseline_seconds,
+                                   Path(args.baseline_dir) if args.baseline_dir else None)
+        if st.baseline[2]:
+            st.lap("baseline_training", t0)
+    if {"diversity", "synthesis"} & sections:
+        st.workers = Workers(args.workers, args, session, ds)
         result["workers"] = args.workers
-    try:
-        if "diversity" in sections:
-            result["diversity"] = diversity_section(st)
-        if "synthesis" in sections:
-            result["synthesis"] = synthesis_section(st)
-    finally:
-        if st.workers is not None:
+        try:
+            # Every PSN job is queued first, syntheses before rounds: this process scores the
+            # syntheses (and plays the baselines) while the workers go on with the rounds.
+            syn_jobs = {psn: [st.workers.synth(psn, st.shapes, SEED_STRIDE * j)
+                              for j in range(args.synthesis_seeds)]
+                        for psn in psns} if "synthesis" in sections else {}
+            div_jobs = {}
+            if "diversity" in sections:
+                t0 = time.perf_counter()
+                st.bank = build_bank(ds)
+                result["thresholds"] = {"vd_cd": st.bank.vd_threshold,
+                                        "vq_cd": st.bank.vq_threshold}
+                st.lap("part_bank", t0)
+                div_jobs = {psn: st.workers.rounds(psn, st.shapes, st.bank) for psn in psns}
+            t0 = time.perf_counter()
+            st.retr = B.Retrieval(ds, session.models.autoencoder,
+                                  max_per_shape=args.retrieval_pairs_per_shape)
+            st.lap("retrieval_index", t0)
+            # Beside the workers this process keeps to one torch thread (two cores, two workers).
+            with B.torch_threads(1 if st.workers.pool is not None else torch.get_num_threads()):
+                div = diversity_baselines(st) if div_jobs else None
+                syn = synthesis_section(st, syn_jobs) if syn_jobs else None
+                if div is not None:
+                    result["diversity"] = diversity_section(st, div_jobs, div)
+                if syn is not None:
+                    result["synthesis"] = syn
+        finally:
             st.workers.close()
     if "placement" in sections:
         t0 = time.perf_counter()
@@ -805,12 +855,9 @@ def run(args) -> dict:
     return result
 
 
-def diversity_section(st: RunState) -> dict:
+def diversity_baselines(st: RunState) -> dict:
+    """The diversity rows this process plays itself: part retrieval and the test parts."""
     div = {}
-    for psn in st.psns:
-        t0 = time.perf_counter()
-        div[psn] = summarise_rounds(st.workers.rounds(psn, st.shapes), N_SUGGESTIONS)
-        st.lap(f"diversity_{psn}", t0)
     t0 = time.perf_counter()
     div["retrieval"] = summarise_rounds(retrieval_rounds(st.retr, st.ds, st.shapes, st.bank),
                                         N_SUGGESTIONS)
@@ -822,25 +869,21 @@ def diversity_section(st: RunState) -> dict:
     return div
 
 
-def synthesis_section(st: RunState) -> dict:
+def diversity_section(st: RunState, jobs: dict[str, Pending], baselines: dict) -> dict:
+    div = {}
+    for psn in st.psns:
+        div[psn] = summarise_rounds(jobs[psn].result(), N_SUGGESTIONS)
+        st.worker_time(f"diversity_{psn}", jobs[psn])
+    return {**div, **baselines}
+
+
+def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
     args, ds, n = st.args, st.ds, len(st.shapes)
     t0 = time.perf_counter()
     ctx = synth_context(ds, st.shapes)
     st.result["copy_threshold_cd"] = ctx.copy_threshold
     st.lap("synthesis_context", t0)
     syn = {}
-    for psn in st.psns:
-        t0 = time.perf_counter()
-        gen, failed = stack_synthesized(st.workers.synth(psn, st.shapes))
-        syn[psn] = {**score_synthesis(gen, ctx), "failed": failed}
-        st.lap(f"synthesis_{psn}", t0)
-        if args.synthesis_seeds > 1:
-            t0 = time.perf_counter()
-            syn[psn]["seeds"] = seed_spread(
-                [syn[psn]] + [score_synthesis(stack_synthesized(st.workers.synth(
-                    psn, st.shapes, SEED_STRIDE * j))[0], ctx)
-                    for j in range(1, args.synthesis_seeds)])
-            st.lap(f"synthesis_{psn}_seeds", t0)
     t0 = time.perf_counter()
     syn["retrieval"] = score_synthesis(synth_retrieval(st.retr, ds, st.shapes), ctx)
     st.lap("synthesis_retrieval", t0)
@@ -855,18 +898,28 @@ def synthesis_section(st: RunState) -> dict:
             ctx.train_full, ctx.test, n, target_cov=TARGET_COV)
         st.lap("synthesis_training_set_draws", t0)
     t0 = time.perf_counter()
-    ae, info, trained = get_shape_ae(ds, args.category, args.train_baselines,
-                                     args.baseline_seconds,
-                                     Path(args.baseline_dir) if args.baseline_dir else None)
-    if trained:  # reported apart from the evaluation's own time
-        st.lap("baseline_training", t0)
-        t0 = time.perf_counter()
+    ae, info, trained = st.baseline
     meshes, empty = B.sample_shape_meshes(ae, n, seed=0)
     gen = np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)])
     syn["imnet_baseline"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
                              "training": info, "trained_in_this_run": trained}
     st.lap("synthesis_imnet_baseline", t0)
-    return syn
+    psn_rows = {}
+    for psn in st.psns:
+        first, *more = jobs[psn]
+        gen, failed = stack_synthesized(first.result())
+        st.worker_time(f"synthesis_{psn}", first)
+        t0 = time.perf_counter()
+        psn_rows[psn] = {**score_synthesis(gen, ctx), "failed": failed}
+        st.lap(f"synthesis_{psn}_scoring", t0)
+        if more:
+            runs = [psn_rows[psn]]
+            for job in more:
+                runs.append(score_synthesis(stack_synthesized(job.result())[0], ctx))
+            st.timings[f"workers_synthesis_{psn}_seeds"] = sum(j.seconds for j in more)
+            psn_rows[psn]["seeds"] = seed_spread(runs)
+    # the PSNs first, as the tables list them
+    return {**psn_rows, **syn}
 
 
 def spec_view(r: dict) -> dict:
