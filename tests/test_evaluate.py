@@ -263,6 +263,14 @@ def test_run_time_gives_the_tables_and_the_model_metrics_apart():
     line = R.run_time({**t, "total": 1563.0 + 360.0, "baseline_training": 360.0})
     assert "Evaluation time 26.1 min" in line and "Plus 6.0 min training" in line
     assert "model metrics" not in R.run_time({"total": 60.0})
+    # the 20-minute target reads the same share, for runs of all three table sections
+    r = {"n": 100, "diversity": {}, "synthesis": {}, "placement": {}, "timings_s": t}
+    assert "tables of one category in <= 20 min on" in R.check_targets(r)[-1]
+    assert R.check_targets(r)[-1].endswith(": met (18.3 min for 100 items per section)")
+    r["timings_s"] = {**t, "total": 1563.0 + 200.0}
+    assert ": MISSED (21.6 min" in R.check_targets(r)[-1]
+    del r["placement"]  # a seeds run, say: no time verdict
+    assert "tables of one" not in "\n".join(R.check_targets(r))
 
 
 def test_report_replaces_only_its_section(tmp_path):
@@ -378,6 +386,17 @@ def test_cli_on_three_shapes(tmp_path):
     syn["cov_pct"], syn["seeds"]["cov_pct"]["mean"] = 50.0, 56.0
     assert "COV >= 55 % for the best PSN: met (cimle: 50 %" in "\n".join(
         R.check_targets(r1["details"]))
+    # no PSN at all: the baselines' rows alone, with the workers started and given nothing
+    out2 = tmp_path / "baselines.json"
+    rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
+                 "--json", str(out2), "--n", "3", "--psn", "none", "--workers", "2",
+                 "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
+                 "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines")])
+    assert rc == 0
+    r2 = json.loads(out2.read_text())
+    assert set(r2["diversity"]) == {"retrieval", "test_parts"}
+    assert set(r2["synthesis"]) == {"retrieval", "training_set", "imnet_baseline"}
+    assert r2["synthesis"]["retrieval"] == r["synthesis"]["retrieval"]
     # --update-manifest refuses data the bundle was not trained on, and changes nothing
     before = (bundle / "manifest.json").read_bytes()
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),

@@ -26,6 +26,7 @@ PAPER_SYNTH = {  # (COV %, MMD x 10^3, JSD x 10^2); chair: PML chairs (our data 
 TARGET_COV = 55.0
 TARGET_PQ = 3.5
 TARGET_SD_CIMLE = 2.0
+TARGET_MINUTES = 20.0  # the paper's tables of one category, on this machine
 
 
 def _f(v, fmt: str = ".2f") -> str:
@@ -89,7 +90,19 @@ def check_targets(r: dict) -> list[str]:
         out.append("- JSD below the whole-shape baseline's for the best PSN: " + (
             "not measured (no whole-shape baseline)" if ae is None else
             f"{'met' if b['jsd_e2'] < ae else 'MISSED'} ({best}: {b['jsd_e2']:.3f} vs {ae:.3f})"))
+    t = r.get("timings_s", {})
+    if all(k in r for k in ("diversity", "synthesis", "placement")) and "total" in t:
+        minutes = tables_seconds(t) / 60
+        out.append(f"- the paper's tables of one category in <= {TARGET_MINUTES:.0f} min on "
+                   f"{os.cpu_count()} cores: {'met' if minutes <= TARGET_MINUTES else 'MISSED'} "
+                   f"({minutes:.1f} min for {r.get('n')} items per section)")
     return out
+
+
+def tables_seconds(t: dict) -> float:
+    """The paper's tables' share of a run's wall time: without baseline training (cached after
+    the first run) and the model metrics (issue 4's section)."""
+    return t["total"] - t.get("baseline_training", 0.0) - t.get("models", 0.0)
 
 
 def run_time(t: dict, workers: int | None = None) -> str:
@@ -102,8 +115,8 @@ def run_time(t: dict, workers: int | None = None) -> str:
     out += f", rounds played by {workers} processes)" if workers and workers > 1 else ")"
     models = t.get("models")
     if models and own - models > 0:
-        out += (f": {(own - models) / 60:.1f} min for the paper's tables (diversity, synthesis, "
-                f"placement) and {models / 60:.1f} min for the model metrics")
+        out += (f": {tables_seconds(t) / 60:.1f} min for the paper's tables (diversity, "
+                f"synthesis, placement) and {models / 60:.1f} min for the model metrics")
     if train:
         out += f". Plus {train / 60:.1f} min training the whole-shape baseline in this run"
     return out + "."

@@ -21,7 +21,9 @@ Sections (``--quick``: 10 instead of 100 items everywhere):
    context is the union of the shape's other ground-truth parts).
 
 The PSNs' rounds (sections 1-3) are played by ``--workers`` processes, shapes interleaved; a
-round's seed is its shape's rank, so the figures do not depend on the split.
+round's seed is its shape's rank, so the figures do not depend on the split. Every PSN job is
+queued at the start (syntheses first), and this process plays the baselines and scores the
+syntheses beside the workers, so no core waits for another.
 
 Baselines (``weights_tools.baselines``): part retrieval, a whole-shape voxel AE + latent GAN
 (IM-NET style, ``imnet_baseline``), and the training set itself; ``test_parts`` (the other parts
@@ -831,8 +833,8 @@ def run(args) -> dict:
             st.lap("retrieval_index", t0)
             # Beside the workers this process keeps to one torch thread (two cores, two workers).
             with B.torch_threads(1 if st.workers.pool is not None else torch.get_num_threads()):
-                div = diversity_baselines(st) if div_jobs else None
-                syn = synthesis_section(st, syn_jobs) if syn_jobs else None
+                div = diversity_baselines(st) if "diversity" in sections else None
+                syn = synthesis_section(st, syn_jobs) if "synthesis" in sections else None
                 if div is not None:
                     result["diversity"] = diversity_section(st, div_jobs, div)
                 if syn is not None:

@@ -16,7 +16,9 @@ Definitions (``a``: [N, 3], ``b``: [M, 3]):
   ``sqrt(#voxels where they differ)`` (paper, Table 1: not rescaled).
 - **COV / MMD** (generated set G against reference set R, distance CD): COV = fraction of R that
   is the nearest neighbour (in R) of at least one member of G; MMD = mean over R of the distance
-  to its nearest member of G.
+  to its nearest member of G. Both read only each row's and column's minimum of the G x R
+  matrix, so ``set_metrics`` sums a pair's CD only until it is proven above them
+  (``chamfer_matrix_for_minima``: the same figures for a third of the work).
 - **JSD**: Jensen-Shannon divergence of the two sets' point distributions over a 28^3 grid of
   points ``i / 27 - 0.5`` clipped to the ball of radius 0.5; every point counts once in the
   cell of its nearest grid point (Achlioptas' code). ``base=2`` as in that code (disjoint
