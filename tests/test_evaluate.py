@@ -397,6 +397,12 @@ def test_cli_on_three_shapes(tmp_path):
     assert set(r2["diversity"]) == {"retrieval", "test_parts"}
     assert set(r2["synthesis"]) == {"retrieval", "training_set", "imnet_baseline"}
     assert r2["synthesis"]["retrieval"] == r["synthesis"]["retrieval"]
+    # with two PSNs the best is the one with the better verdict figure, not the first set's
+    other = json.loads(json.dumps(syn))
+    other["cov_pct"], other["seeds"]["cov_pct"]["mean"] = 58.0, 52.0
+    two = {**r1["details"], "psns": ["cimle", "cddpm"],
+           "synthesis": {**r1["details"]["synthesis"], "cddpm": other}}
+    assert "COV >= 55 % for the best PSN: met (cimle: 50 %" in "\n".join(R.check_targets(two))
     # --update-manifest refuses data the bundle was not trained on, and changes nothing
     before = (bundle / "manifest.json").read_bytes()
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),

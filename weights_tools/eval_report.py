@@ -70,12 +70,17 @@ def check_targets(r: dict) -> list[str]:
         "not measured" if v is None else f"{'met' if v >= TARGET_SD_CIMLE else 'MISSED'} ({v:.2f})"))
     psn_syn = {k: v for k, v in syn.items() if k in r.get("psns", []) and "cov_pct" in v}
     if psn_syn:
-        best = max(psn_syn, key=lambda k: (psn_syn[k]["cov_pct"], -psn_syn[k]["jsd_e2"]))
-        b = psn_syn[best]
         # Judged on the mean over seed sets where they were played: one set's COV moves by
-        # several points, and the first set is the one earlier choices were read on.
+        # several points, and the first set is the one earlier choices were read on. The best
+        # PSN is the one with the best such figure.
+        def verdict_cov(v: dict) -> float:
+            spread = v.get("seeds", {}).get("cov_pct")
+            return v["cov_pct"] if not spread else spread["mean"]
+
+        best = max(psn_syn, key=lambda k: (verdict_cov(psn_syn[k]), -psn_syn[k]["jsd_e2"]))
+        b = psn_syn[best]
         spread = b.get("seeds", {}).get("cov_pct")
-        cov = b["cov_pct"] if not spread else spread["mean"]
+        cov = verdict_cov(b)
         beside = "" if not spread else (
             f"; mean over {len(spread['values'])} seed sets {spread['mean']:.1f} +- "
             f"{spread['sd']:.1f} %, the verdict's figure")
