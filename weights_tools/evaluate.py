@@ -733,9 +733,7 @@ class Workers:
         return Pending(chunks, futs, len(shapes))
 
     def rounds(self, psn: str, shapes: np.ndarray, bank: PartBank) -> Pending:
-        return self._submit(_worker_rounds,
-                            lambda se, ds, sh, p, b: psn_rounds(se, ds, sh, p, b),
-                            psn, shapes, bank)
+        return self._submit(_worker_rounds, psn_rounds, psn, shapes, bank)
 
     def synth(self, psn: str, shapes: np.ndarray, offset: int = 0) -> Pending:
         return self._submit(_worker_synth,
