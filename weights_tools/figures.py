@@ -61,22 +61,30 @@ def comparison_figure(session: Session, ds, out_png: str | Path, rows: int = 4, 
                                       f"each from {', '.join(kinds)}", names=names)
 
 
-def tree_figure(session: Session, out_png: str | Path, iterations: int = 3, branching: int = 2,
-                seed: int = 0, model: str = "cimle") -> str:
-    leaves = session.synthesize(iterations=iterations, branching=branching, seed=seed,
-                                model=model)
-    # Every node of the tree, level by level: a node is a prefix of some leaf's path.
-    shapes, names = [], []
+def tree_nodes(leaves: list, iterations: int) -> list[tuple[list, str]]:
+    """Every node of a synthesis tree once, level by level: (its parts, its name). A node is a
+    prefix of some leaf's path; a leaf that stopped growing (its label plan complete) is drawn
+    at its own level only, not again at every later one."""
+    nodes = []
     for depth in range(iterations + 1):
         seen = set()
         for leaf in leaves:
             key = leaf.path[:depth]
-            if key in seen:
+            if len(leaf.path) < depth or key in seen:
                 continue
             seen.add(key)
-            parts = leaf.parts[:depth + 1]
-            shapes.append([(p.verts, p.faces, p.label) for p in parts])
-            names.append("root" if depth == 0 else "-".join(str(b + 1) for b in key))
+            nodes.append((leaf.parts[:depth + 1],
+                          "root" if depth == 0 else "-".join(str(b + 1) for b in key)))
+    return nodes
+
+
+def tree_figure(session: Session, out_png: str | Path, iterations: int = 3, branching: int = 2,
+                seed: int = 0, model: str = "cimle") -> str:
+    leaves = session.synthesize(iterations=iterations, branching=branching, seed=seed,
+                                model=model)
+    nodes = tree_nodes(leaves, iterations)
+    shapes = [[(p.verts, p.faces, p.label) for p in parts] for parts, _ in nodes]
+    names = [name for _, name in nodes]
     return render_contact_sheet(shapes, out_png, cols=branching ** iterations, tile=200,
                                 title=f"{session.category}: synthesis tree ({model}, "
                                       f"{iterations} iterations x {branching} branches)",
