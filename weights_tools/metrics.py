@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -69,17 +70,21 @@ class _Stacked:
             raise ValueError("Chamfer distance of an empty point set")
         self.sets = sets
         self.sizes = np.array([len(x) for x in sets], np.int64)
-        flat = np.concatenate(sets) if sets else np.zeros((0, 3))
-        # Queried in Morton (Z-curve) order: consecutive queries walk the same tree branches,
-        # a quarter faster than set by set.
+
+    @cached_property
+    def _ordered(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every point, in Morton (Z-curve) order, and the set of each: consecutive queries walk
+        the same tree branches, a quarter faster than set by set. Built on first use only
+        (``chamfer_matrix_for_minima`` queries set by set and never needs it)."""
+        flat = np.concatenate(self.sets) if self.sets else np.zeros((0, 3))
         order = np.argsort(morton_codes(flat), kind="stable")
-        self.flat = flat[order]
-        self.set_of = np.repeat(np.arange(len(sets)), self.sizes)[order]
+        return flat[order], np.repeat(np.arange(len(self.sets)), self.sizes)[order]
 
     def mean_sq_to(self, tree: cKDTree, workers: int) -> np.ndarray:
         """Mean squared distance from each set's points to ``tree``'s set -> ``[n_sets]``."""
-        d, _ = tree.query(self.flat, workers=workers)
-        return np.bincount(self.set_of, weights=d * d, minlength=len(self.sets)) / self.sizes
+        flat, set_of = self._ordered
+        d, _ = tree.query(flat, workers=workers)
+        return np.bincount(set_of, weights=d * d, minlength=len(self.sets)) / self.sizes
 
 
 def morton_codes(points: np.ndarray, bits: int = 10) -> np.ndarray:
@@ -146,7 +151,7 @@ def chamfer_matrix_for_minima(A, B, proxy: np.ndarray, candidates: int = 3, chun
     trees_b = [cKDTree(x) for x in b.sets]
     trees_a = [cKDTree(x) for x in a.sets]
 
-    def mean_sq(points: list[np.ndarray], tree: cKDTree, threads: int = workers) -> np.ndarray:
+    def sum_sq(points: list[np.ndarray], tree: cKDTree, threads: int = workers) -> np.ndarray:
         """Sum of squared nearest distances of each of ``points`` to the tree's set."""
         sizes = np.array([len(p) for p in points])
         dd, _ = tree.query(np.concatenate(points), workers=threads)
@@ -154,10 +159,10 @@ def chamfer_matrix_for_minima(A, B, proxy: np.ndarray, candidates: int = 3, chun
 
     for j in range(m):  # the candidates, exactly
         rows = np.flatnonzero(first[:, j])  # never empty: k >= 1 per column
-        d[rows, j] = mean_sq([a.sets[i] for i in rows], trees_b[j]) / a.sizes[rows]
+        d[rows, j] = sum_sq([a.sets[i] for i in rows], trees_b[j]) / a.sizes[rows]
     for i in range(n):
         cols = np.flatnonzero(first[i])
-        d[i, cols] += mean_sq([b.sets[j] for j in cols], trees_a[i]) / b.sizes[cols]
+        d[i, cols] += sum_sq([b.sets[j] for j in cols], trees_a[i]) / b.sizes[cols]
     bound = np.maximum(d.min(1)[:, None], d.min(0)[None, :])  # U_i, V_j: above the minima
     partial = np.where(first, np.inf, 0.0)  # a lower bound of each open pair's CD
     open_ = ~first
@@ -174,7 +179,7 @@ def chamfer_matrix_for_minima(A, B, proxy: np.ndarray, candidates: int = 3, chun
             live = np.flatnonzero(live_of)
             if not len(live):
                 break
-            part[live] += mean_sq([chunk(inner.sets[q], c) for q in live], tree, 1) / \
+            part[live] += sum_sq([chunk(inner.sets[q], c) for q in live], tree, 1) / \
                 inner.sizes[live]
             live_of[live] = part[live] <= bound[sel][live]
 
