@@ -90,8 +90,12 @@ def test_suggestions_snap_onto_the_seat_and_can_be_told_not_to():
                 assert abs(moved - x.scores["snap"]) < 1e-9
                 assert moved <= 4 / R * np.sqrt(3) + 1e-9
                 moved_any |= moved > 0
-        # detached parts are held back behind every touching one
+        # detached parts are held back behind every touching one (while the round holds fewer
+        # than its limit of max(n, 4); past it, one is shown in turn), and parts on the wrong
+        # side of the seat (arms under it) behind those
         gaps = [x.scores["gap_voxels"] for x in a.suggestions]
-        detached = [g > 1 for g in gaps]
-        assert detached == sorted(detached), gaps
+        wrong = [x.scores["misordered"] for x in a.suggestions]
+        detached = [g > 1 for g, w in zip(gaps, wrong) if not w]
+        assert wrong == sorted(wrong)
+        assert a.filter_stats["detached"] >= 4 or detached == sorted(detached), gaps
     assert moved_any

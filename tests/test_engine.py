@@ -215,3 +215,21 @@ def test_an_asked_label_is_never_swapped_for_another(session):
     assert rnd.filter_stats["candidates"] > 8 * 4  # the first batch alone held too few arms
     with pytest.raises(NoPartError, match="offered no back part"):
         session.suggest(Assembly([seat()]), n=4, model="cgan", seed=0, label="back")
+
+
+def test_parts_go_to_their_side_of_the_seat(session):
+    """The chair bundle's manifest records that arms and backs sit above the seat and legs
+    below it in every training chair; a round ranks a candidate on the wrong side with those
+    that break a placement rule: cIMLE and cDDPM rounds show none, and MDN's (which names
+    leg-like parts arms) shows its wrong-side arms only after any on the right side."""
+    above = session.models.label_above
+    assert "seat" in above["arms"] and "seat" in above["back"] and "legs" in above["seat"]
+    for label, model in (("arms", "cimle"), ("legs", "cddpm"), ("back", "cimle"),
+                         ("arms", "mdn")):
+        rnd = session.suggest(Assembly([seat()]), n=4, model=model, seed=1, label=label)
+        seat_z = rnd.cond.present_heights["seat"][0]
+        wrong = [s.scores["misordered"] for s in rnd.suggestions]
+        assert wrong == sorted(wrong)
+        assert model == "mdn" or not any(wrong)
+        for s, w in zip(rnd.suggestions, wrong):
+            assert (s.translation[2] > seat_z) == ((label != "legs") != w)

@@ -408,6 +408,29 @@ def test_cli_on_three_shapes(tmp_path):
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--sections", "models", "--update-manifest"])
     assert rc == 2 and (bundle / "manifest.json").read_bytes() == before
+    # a bundle trained before a dataset figure existed gets it from regenerated data with
+    # ``export --dataset-figures``; the figures it has stay its own training data's
+    from diverse_parts.engine import weights as engine_weights
+    from weights_tools import export
+    from weights_tools.train import label_above
+
+    man = json.loads(before)
+    summary = {k: v for k, v in man["dataset"].items() if k not in ("label_above",
+                                                                     "figures_from")}
+    engine_weights.write_manifest(bundle, {**{k: v for k, v in man.items()
+                                              if k not in ("models", "files")},
+                                           "dataset": summary})
+    assert export.main(["--dataset-figures", str(data), "--out", str(bundle)]) == 0
+    got = json.loads((bundle / "manifest.json").read_text())["dataset"]
+    assert got["label_above"] == label_above(load_dataset(data))
+    assert got["part_overlap"] == summary["part_overlap"]
+    assert got["figures_from"]["label_above"]["hash"] == load_dataset(data).meta["hash"]
+    assert E.open_session("chair", bundle).models.label_above == {k: tuple(v) for k, v in
+                                                                 got["label_above"].items()}
+    guitar = tmp_path / "weights" / "guitar"
+    shutil.copytree(ROOT / "diverse_parts" / "weights" / "guitar", guitar)
+    with pytest.raises(SystemExit, match="holds 'chair' shapes"):
+        export.add_dataset_figures(guitar, data)
 
 
 def test_update_manifest_writes_the_dataset_summary_before_the_rounds_read_it(ds):
@@ -416,15 +439,27 @@ def test_update_manifest_writes_the_dataset_summary_before_the_rounds_read_it(ds
     with the dataset's own figures is not."""
     from types import SimpleNamespace
 
-    from weights_tools.train import dataset_figures, label_frequency, part_overlap
+    from weights_tools.train import dataset_figures, label_above, label_frequency, part_overlap
 
-    fresh = {"label_frequency": label_frequency(ds), "part_overlap": part_overlap(ds)}
+    fresh = {"label_frequency": label_frequency(ds), "part_overlap": part_overlap(ds),
+             "label_above": label_above(ds)}
     figures = dataset_figures(ds)
     assert figures == fresh
     assert not E.dataset_summary_stale(SimpleNamespace(manifest={"dataset": fresh}), figures)
     old = {"dataset": {"label_frequency": fresh["label_frequency"]}}
     assert E.dataset_summary_stale(SimpleNamespace(manifest=old), figures)
     assert fresh["part_overlap"] and all(0 <= v <= 1 for v in fresh["part_overlap"].values())
+
+
+def test_label_order_is_read_off_the_training_split(ds):
+    """The box chairs have their back above the seat above the legs in every shape; a rule
+    needs enough shapes that have both labels."""
+    from weights_tools.train import label_above
+
+    n = len(ds.train_shapes)
+    got = label_above(ds, min_shapes=n)
+    assert {k: sorted(v) for k, v in got.items()} == {"back": ["legs", "seat"], "seat": ["legs"]}
+    assert label_above(ds, min_shapes=n + 1) == {}
 
 
 def test_the_baseline_budget_counts_cpu_time_not_waiting(ds):

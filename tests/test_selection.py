@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from diverse_parts.engine.selection import (CandidateScores, FilterConfig, overlap_limits,
-                                            placement_scores, select_diverse)
+from diverse_parts.engine.selection import (CandidateScores, FilterConfig, misordered,
+                                            overlap_limits, placement_scores, select_diverse)
 
 
 def scores(m, overlap=None, contact=None, volume=None):
@@ -151,3 +151,30 @@ def test_part_overlap_is_what_the_filter_measures_on_real_parts():
     body, wing = _TwoBoxes().grids
     assert got["wings"] == pytest.approx(0.5, abs=1e-4)
     assert got["body"] == pytest.approx((body & wing).sum() / body.sum(), abs=1e-4)
+
+
+def test_a_part_on_the_wrong_side_of_the_assembly_is_misordered():
+    """Arms sit above a seat and legs below it in the training split: arms under the seat, legs
+    over it and arms above the back they must stay under are misordered; a label with no rule,
+    or a rule about a label the assembly lacks, never is."""
+    above = {"arms": ["seat"], "back": ["seat", "arms"], "seat": ["legs"]}
+    present = {"seat": [0.0]}
+    got = misordered(["arms", "arms", "legs", "legs", "back", "wings"],
+                     [0.1, -0.1, -0.2, 0.05, -0.3, -0.4], present, above)
+    assert got.tolist() == [False, True, False, True, True, False]
+    # with a back present, arms must be between the seat and the back's centre
+    got = misordered(["arms", "arms"], [0.1, 0.3], {"seat": [0.0], "back": [0.2]}, above)
+    assert got.tolist() == [False, True]
+    assert not misordered(["arms"], [-0.5], {}, above).any()  # nothing to be above yet
+
+
+def test_a_misordered_candidate_is_shown_only_when_nothing_else_is_left():
+    z = np.random.default_rng(4).random((4, 16))
+    sc = scores(4)
+    sc.misordered = np.array([True, False, False, True])
+    chosen, stats = select_diverse(z, 2, sc, FilterConfig())
+    assert stats.order == 2 and set(chosen) == {1, 2} and stats.fallback == 0
+    # too few pass: a misordered candidate comes after one that only overlaps too much
+    sc.overlap = np.array([0.0, 0.9, 0.0, 0.0])
+    chosen, stats = select_diverse(z, 3, sc, FilterConfig())
+    assert chosen[0] == 2 and chosen[1] == 1 and chosen[2] in (0, 3) and stats.fallback == 2

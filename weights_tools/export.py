@@ -1,5 +1,8 @@
 """``python -m weights_tools export --run runs/chair --out diverse_parts/weights/chair``.
 
+(``--dataset-figures data/chair --out diverse_parts/weights/chair`` adds the dataset figures a
+shipped bundle's manifest lacks, see ``add_dataset_figures``.)
+
 Copies every model a run holds in ``<run>/weights`` (pcn, localizer, localizer_geometry_only,
 decoder, psn_*, classifier, ...), each verified (sha256, rebuilt from its config) and copied
 as the fp16 safetensors + JSON written by ``engine.weights.save_module``, and writes
@@ -115,9 +118,37 @@ def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) ->
     return _write_checked_manifest(bundle, info)
 
 
+def add_dataset_figures(bundle: str | Path, data: str | Path) -> dict:
+    """Add to a bundle's manifest the dataset figures (``train.dataset_figures``) it lacks,
+    computed on the training split of ``data``, which must be of the bundle's category; figures
+    it has stay as they are. For bundles trained on a dataset no longer at hand (regenerated
+    since, with another hash), when a later version reads a new figure: each added figure's
+    source is recorded under "dataset" "figures_from"."""
+    from .dataset import load_dataset
+    from .train import dataset_figures
+
+    bundle = Path(bundle)
+    weights.load_bundle(bundle)  # only a bundle that verifies is changed
+    info = json.loads((bundle / weights.MANIFEST).read_text())
+    ds = load_dataset(data)
+    if ds.meta.get("category") != info.get("category"):
+        raise SystemExit(f"{data} holds {ds.meta.get('category')!r} shapes, the bundle "
+                         f"{info.get('category')!r}")
+    summary = dict(info.get("dataset") or {})
+    added = {k: v for k, v in dataset_figures(ds).items() if k not in summary}
+    source = {"hash": ds.meta.get("hash"), "path": str(data)}
+    summary.update(added)
+    summary["figures_from"] = {**summary.get("figures_from", {}), **{k: source for k in added}}
+    info["dataset"] = summary
+    info = {k: v for k, v in info.items() if k not in ("models", "files", "bytes")}
+    man = _write_checked_manifest(bundle, info)
+    man["added"] = sorted(added)
+    return man
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m weights_tools export")
-    ap.add_argument("--run", required=True)
+    ap.add_argument("--run", default=None)
     ap.add_argument("--out", required=True)
     ap.add_argument("--category", default=None)
     ap.add_argument("--unpack", action="store_true",
@@ -126,7 +157,16 @@ def main(argv: list[str]) -> int:
                     help="copy only model NAME (trained by --stage, default: its stage "
                          "'sampler' for placement_sampler) from --run into bundle --out")
     ap.add_argument("--stage", default=None, help="with --add: the stage that trained it")
+    ap.add_argument("--dataset-figures", default=None, metavar="DATA",
+                    help="add the dataset figures bundle --out lacks, from dataset DATA "
+                         "(its training split; same category); no --run")
     a = ap.parse_args(argv)
+    if a.dataset_figures:
+        man = add_dataset_figures(a.out, a.dataset_figures)
+        print(f"added {', '.join(man['added']) or 'nothing'} to {a.out}'s dataset summary")
+        return 0
+    if not a.run:
+        ap.error("--run is required (except with --dataset-figures)")
     if a.add:
         stage = a.stage or {"placement_sampler": "sampler"}.get(a.add, a.add)
         man = add_to_bundle(a.run, a.out, a.add, stage)

@@ -119,10 +119,44 @@ def part_overlap(ds, quantile: float = OVERLAP_QUANTILE) -> dict[str, float]:
     return {lb: round(float(np.quantile(v, quantile)), 4) for lb, v in sorted(by_label.items())}
 
 
+# A label pair's vertical order is kept as a rule only where the training split shows it in
+# nearly every shape that has both, and in enough of them to mean something.
+ORDER_AGREEMENT = 0.99
+ORDER_MIN_SHAPES = 20
+
+
+def label_above(ds, agreement: float = ORDER_AGREEMENT, min_shapes: int = ORDER_MIN_SHAPES
+                ) -> dict[str, list[str]]:
+    """Per label, the labels whose parts its parts sit above (box centre height, z up) in at
+    least ``agreement`` of the >= ``min_shapes`` training shapes that have both: a chair's arms
+    above its seat, an airplane's tail above its body. Why: synthesis placed arms under a seat
+    (4 of 36 cIMLE chairs with arms) though 270 of 270 training chairs have them above; the
+    selection filter ranks such candidates with the ones that break a placement rule. Training
+    split only."""
+    labels = list(ds.meta["labels"])
+    above = np.zeros((len(labels), len(labels)))
+    both = np.zeros((len(labels), len(labels)))
+    for sh in ds.train_shapes:
+        z: dict[int, list[float]] = {}
+        for p in ds.parts_of_shape(int(sh)):
+            z.setdefault(int(ds.label[p]), []).append(float(ds.translation[p][2]))
+        for a, za in z.items():
+            for b, zb in z.items():
+                if a != b:
+                    both[a, b] += 1
+                    above[a, b] += min(za) > max(zb)
+    out = {labels[a]: [labels[b] for b in range(len(labels))
+                       if both[a, b] >= min_shapes and above[a, b] >= agreement * both[a, b]]
+           for a in range(len(labels))}
+    return {lb: v for lb, v in out.items() if v}
+
+
 def dataset_figures(ds) -> dict:
     """What suggestion rounds read from a manifest's "dataset": the training split's label
-    frequencies (label plans) and per-label overlap limits (the selection filter)."""
-    return {"label_frequency": label_frequency(ds), "part_overlap": part_overlap(ds)}
+    frequencies (label plans), per-label overlap limits and vertical label order (the
+    selection filter)."""
+    return {"label_frequency": label_frequency(ds), "part_overlap": part_overlap(ds),
+            "label_above": label_above(ds)}
 
 
 def _other_dataset(path: str, ds):

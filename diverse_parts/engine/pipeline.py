@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
@@ -32,8 +33,8 @@ from .extract import COARSE, extract_part_mesh
 from .meshing import MeshingError
 from .models.pcn import prepare_volume
 from .models.placement_sampler import apply_residual
-from .selection import (FilterConfig, FilterStats, overlap_limits, placement_scores,
-                        select_diverse)
+from .selection import (CandidateScores, FilterConfig, FilterStats, misordered,
+                        overlap_limits, placement_scores, select_diverse)
 from .voxelize import NoVolumeError, VoxelizeError, gather_triangles, voxelize_triangles
 
 GRID = 64          # shape/part grids handed to the encoder (pooled to the conv resolution)
@@ -61,6 +62,9 @@ class Models:
     # per label: how far its real parts overlap the rest of their shape (manifest "dataset"
     # "part_overlap"); raises the selection filter's overlap limit for that label
     overlap_limit: dict[str, float] = field(default_factory=dict)
+    # per label: the labels its parts sit above in the training split (manifest "dataset"
+    # "label_above"); the selection filter ranks a candidate on the wrong side last
+    label_above: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
 @dataclass
@@ -227,24 +231,26 @@ class RefinedPlacements:
     costs ~15 ms a candidate, too much to spend on all m. The overlap and contact filters
     therefore rank candidates by the head's placement, and a correction is kept only if it
     breaks none of their rules that the head's placement kept (touching the assembly, overlap,
-    staying in the shape box): the refiner learned real parts' placements, and a generated
-    part it enlarges or moves can otherwise leave the box or its contact."""
+    staying in the shape box, the label order): the refiner learned real parts' placements,
+    and a generated part it enlarges or moves can otherwise leave the box or its contact."""
 
     def __init__(self, models: Models, vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor,
                  grid: np.ndarray, asm32: np.ndarray, filters: FilterConfig, ranking: list[int],
-                 batch: int, limits: np.ndarray | None = None):
+                 batch: int, limits: np.ndarray | None = None,
+                 order: Callable[[list[int], np.ndarray], np.ndarray] | None = None):
         self.refiner = models.refiner if models.assembly_aware else None
         self.vox, self.s, self.t = vox, s, t
         self.fine = torch.from_numpy(grid)[None, None].float() if self.refiner else None
-        self.asm32, self.filters, self.limits = asm32, filters, limits
+        self.asm32, self.filters, self.limits, self.order = asm32, filters, limits, order
         self.ranking, self.batch = ranking, max(1, batch)
         self.done: dict[int, tuple[float, np.ndarray]] = {}
         self.kept = self.rejected = 0
 
     def _rules(self, cand: list[int], vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor
                ) -> np.ndarray:
-        """[k, 3] bool for candidates ``cand``: touches, overlap within its limit, inside the
-        box (+1 voxel)."""
+        """[k, 4] bool for candidates ``cand``: touches, overlap within its limit, inside the
+        box (+1 voxel), on the right side of the assembly's parts (``order``: (candidates,
+        heights) -> misordered)."""
         sc = placement_scores(frames.place_volume(vox, s, t)[:, 0].numpy(), self.asm32,
                               self.filters)
         occ = vox[:, 0].numpy() >= self.filters.occupancy
@@ -258,7 +264,9 @@ class RefinedPlacements:
             hi = ((idx.max(0) + 1) / res - 0.5) * float(s[k]) + t[k].numpy()
             inside[k] = bool((lo >= -0.5 - 1 / GRID).all() and (hi <= 0.5 + 1 / GRID).all())
         sc.limit = None if self.limits is None else self.limits[cand]
-        return np.stack([sc.contact, ~sc.overlaps(self.filters), inside], 1)
+        ordered = (np.ones(len(cand), dtype=bool) if self.order is None
+                   else ~self.order(cand, t[:, 2].numpy()))
+        return np.stack([sc.contact, ~sc.overlaps(self.filters), inside, ordered], 1)
 
     @torch.no_grad()
     def __call__(self, i: int) -> tuple[float, np.ndarray]:
@@ -351,6 +359,8 @@ class Condition:
     y: torch.Tensor             # [1, 128]
     present_labels: set[str]    # labels the classifier gives the assembly's own parts
     timings: dict = field(default_factory=dict)
+    # label -> box centre heights (shape frame) of the assembly's parts of that label
+    present_heights: dict[str, list[float]] = field(default_factory=dict)
 
 
 MAX_SIZE_RATIO = 100.0  # a part this much larger than another is almost surely a mistake
@@ -384,10 +394,10 @@ def condition_on(models: Models, assembly: Assembly) -> Condition:
     grid = assembly_grid(assembly, frame, np.concatenate(tris))                       # 2
     t2 = time.perf_counter()
     y = encode(models, grid)                                                          # 3
-    present = classify_parts(models, assembly, tris, normalised)
+    heights = classify_parts(models, assembly, tris, normalised, frame)
     t3 = time.perf_counter()
-    return Condition(frame, grid, y, present,
-                     {"frame": t1 - t0, "voxelize": t2 - t1, "encode": t3 - t2})
+    return Condition(frame, grid, y, set(heights),
+                     {"frame": t1 - t0, "voxelize": t2 - t1, "encode": t3 - t2}, heights)
 
 
 @torch.no_grad()
@@ -398,29 +408,45 @@ def code_and_label(models: Models, grid: np.ndarray) -> tuple[torch.Tensor, str]
 
 
 def classify_parts(models: Models, assembly: Assembly, tris: list[np.ndarray],
-                   normalised: dict[int, tuple]) -> set[str]:
-    """Labels of the assembly's parts (their own, else the classifier's), to avoid repeats."""
-    labels = set()
+                   normalised: dict[int, tuple], frame: Frame) -> dict[str, list[float]]:
+    """Labels of the assembly's parts (their own, else the classifier's), to avoid repeats,
+    each with the box centre heights in ``frame`` of its parts (the label order rule)."""
+    heights: dict[str, list[float]] = {}
     for i, part in enumerate(assembly.parts):
-        if part.label in models.labels:
-            labels.add(part.label)
-            continue
-        try:
-            if i not in normalised:
-                normalised[i] = normalised_part_grid(tris[i], part.name or f"part {i}")
-            grid = normalised[i][0]
-        except AssemblyError:
-            continue
-        labels.add(code_and_label(models, grid)[1])
-    return labels
+        z = frame.to_model(tris[i].reshape(-1, 3))[:, 2]
+        label = part.label
+        if label not in models.labels:
+            try:
+                if i not in normalised:
+                    normalised[i] = normalised_part_grid(tris[i], part.name or f"part {i}")
+                label = code_and_label(models, normalised[i][0])[1]
+            except AssemblyError:
+                continue
+        heights.setdefault(label, []).append(float(z.min() + z.max()) / 2)
+    return heights
 
 
-# How many more candidate batches a round draws when too few candidates carry the label asked.
+# How many more candidate batches a round draws when too few candidates carry the label asked,
+# or too few of those pass the placement filters.
 EXTRA_LABEL_BATCHES = 3
 
 
 class NoPartError(AssemblyError):
     """No candidate of a round carries the label asked for."""
+
+
+def candidate_scores(models: Models, cond: Condition, filters: FilterConfig, labels: np.ndarray,
+                     t: torch.Tensor, placed: torch.Tensor, asm32: np.ndarray
+                     ) -> CandidateScores:
+    """Step 7's scores of candidates (label ids ``labels``, translations ``t``, placed volumes
+    ``placed [m,1,32,32,32]``) against the assembly at 32^3: overlap within their label's limit,
+    contact, the label order."""
+    names = [models.labels[int(lb)] for lb in labels]
+    scores = placement_scores(placed[:, 0].numpy(), asm32, filters)
+    scores.limit = overlap_limits(names, models.overlap_limit, filters)
+    scores.misordered = misordered(names, t[:, 2].numpy(), cond.present_heights,
+                                   models.label_above)
+    return scores
 
 
 def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
@@ -455,17 +481,24 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     # to find parts that touch the assembly.
     m = max(n * oversample, n + 24)
     asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
+    asm32 = asm_vol[0, 0].numpy() >= 0.5
     wanted_ids = None if wanted is None else [models.labels.index(lb) for lb in wanted]
-    batches = []
+    batches, usable = [], 0
     for _ in range(1 + (EXTRA_LABEL_BATCHES if wanted is not None else 0)):
         z = sample_candidates(models, model, cond.y, m, gen)                          # 4
         lap("sample", 0.2)
         batches.append((z, *name_and_place(models, z, cond.y, asm_vol, gen)))         # 5-6
         lap("place", 0.25)
-        if wanted is None or sum(int(np.isin(b[1], wanted_ids).sum()) for b in batches) >= n:
+        if wanted is None:
+            break
+        _, lb, _, _, tb, pb, _ = batches[-1]
+        usable += int((np.isin(lb, wanted_ids) & candidate_scores(
+            models, cond, filters, lb, tb, pb, asm32).passing(filters)).sum())
+        if usable >= n:
             break
     # A requested label is a promise: candidates of other labels are never handed back, so a
-    # rare label draws more batches before the round gives up on it.
+    # rare label, or one whose candidates all break a placement rule (arms of a chair drawn
+    # under its seat), draws more batches before the round falls back on the least bad.
     z, labels, label_prob, s, t, placed, vox = (
         batches[0] if len(batches) == 1 else
         [np.concatenate(c) if isinstance(c[0], np.ndarray) else torch.cat(c)
@@ -488,10 +521,9 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         d = np.linalg.norm(z.numpy()[:, None] - ex[None], axis=2).min(1) / np.sqrt(z.shape[1])
         near = d < filters.min_latent_distance
         allowed = ~near if allowed is None else (allowed & ~near)
-    asm32 = asm_vol[0, 0].numpy() >= 0.5
-    scores = placement_scores(placed[:, 0].numpy(), asm32, filters)
-    scores.limit = overlap_limits([models.labels[int(lb)] for lb in labels],
-                                  models.overlap_limit, filters)
+    scores = candidate_scores(models, cond, filters, labels, t, placed, asm32)
+    names = [models.labels[int(lb)] for lb in labels]
+    order = partial(misordered, present=cond.present_heights, above=models.label_above)
     # Rank every candidate (filter-passing ones first, most diverse first); mesh down the
     # ranking until n meshes exist: the implicit decoder can find a part empty that the
     # voxel decoder did not.
@@ -504,16 +536,35 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     lap("place", 0.3)
     contact = ContactField.of(cond.grid) if filters.snap_voxels > 0 else None
     placement = RefinedPlacements(models, vox, s, t, cond.grid, asm32, filters, ranking, batch=n,
-                                  limits=scores.limit)
+                                  limits=scores.limit,
+                                  order=lambda cand, tt: order([names[j] for j in cand], tt))
     suggestions: list[Suggestion] = []
     # Meshes of candidates that touched at 32^3 but whose decoded part stays detached after the
     # snap, or has a piece that touches nothing: handed back only if too few others mesh (at
     # most max(n, 4) of them, bounding the extra decodes; automated synthesis asks for n = 1).
     held: list[Suggestion] = []
-    names = [models.labels[int(lb)] for lb in labels]
-    for rank, i in label_spread_order(ranking, passing, names, suggestions, n):
+    # A fallback on the wrong side of the assembly (arms under a seat) is the worst fault of
+    # all: meshed only after the held parts, if still too few.
+    wrong_side: list[tuple[int, int]] = []
+
+    def meshing_order() -> Iterator[tuple[int, int] | None]:
+        for rank, i in label_spread_order(ranking, passing, names, suggestions, n):
+            if rank >= passing and scores.misordered[i]:
+                wrong_side.append((rank, i))
+                continue
+            yield rank, i
+        yield None  # the held parts' turn
+        yield from wrong_side
+
+    for item in meshing_order():
         if len(suggestions) == n:
             break
+        if item is None:
+            stats.fallback += len(held[:n - len(suggestions)])
+            suggestions += held[:n - len(suggestions)]
+            held = []
+            continue
+        rank, i = item
         try:
             verts, faces = mesh_latent(models, z[i], resolution, vox[i:i + 1])        # 8
         except MeshingError:
@@ -530,6 +581,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             label=models.labels[int(labels[i])], label_prob=float(label_prob[i]),
             latent=z[i].numpy().copy(), scale=si, translation=ti,
             scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i]),
+                    "misordered": bool(scores.misordered[i]),
                     "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap),
                     "detached_pieces": int(pieces)})
         if rank < passing and (gap > 1.0 or pieces) and len(held) < max(n, 4):

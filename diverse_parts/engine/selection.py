@@ -7,6 +7,7 @@ by farthest-point selection in latent space. Each filter's firing count is repor
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +42,7 @@ class FilterStats:
     duplicate: int = 0
     overlap: int = 0
     floating: int = 0
+    order: int = 0     # on the wrong side (above or below) of a present part, see misordered
     label: int = 0
     empty: int = 0
     kept: int = 0
@@ -59,10 +61,18 @@ class CandidateScores:
     reasons: list[str] = field(default_factory=list)
     # [m] each candidate's overlap limit (by its label, see overlap_limits); None: max_overlap
     limit: np.ndarray | None = None
+    # [m] bool: above or below a present part against the training split's order (misordered)
+    misordered: np.ndarray | None = None
 
     def overlaps(self, cfg: FilterConfig) -> np.ndarray:
         """[m] bool: overlapping the assembly by more than the candidate's limit."""
         return self.overlap > (cfg.max_overlap if self.limit is None else self.limit)
+
+    def passing(self, cfg: FilterConfig) -> np.ndarray:
+        """[m] bool: non-empty and breaking no placement rule (what select_diverse keeps,
+        duplicates aside)."""
+        ok = (self.volume > 0) & ~self.overlaps(cfg) & np.asarray(self.contact, dtype=bool)
+        return ok if self.misordered is None else ok & ~np.asarray(self.misordered, dtype=bool)
 
 
 def overlap_limits(labels: list[str], learned: dict[str, float], cfg: FilterConfig
@@ -71,6 +81,22 @@ def overlap_limits(labels: list[str], learned: dict[str, float], cfg: FilterConf
     label (how far its real parts pass into the rest of their shape: wing roots through a
     fuselage), never stricter than ``cfg.max_overlap``."""
     return np.array([max(cfg.max_overlap, float(learned.get(lb, 0.0))) for lb in labels])
+
+
+def misordered(labels: Sequence[str], heights: np.ndarray,
+               present: Mapping[str, Sequence[float]], above: Mapping[str, Sequence[str]]
+               ) -> np.ndarray:
+    """[m] bool: candidate k, labelled ``labels[k]`` with its box centre at height
+    ``heights[k]`` (shape frame, z up), is not above every present part of a label its label
+    sits above in the training split (``above``, the manifest's "label_above"), or not below
+    every present part of a label that sits above its own. ``present``: label -> box centre
+    heights of the assembly's parts."""
+    out = np.zeros(len(labels), dtype=bool)
+    for k, (lb, h) in enumerate(zip(labels, np.asarray(heights, dtype=float))):
+        below = [z for b in above.get(lb, ()) for z in present.get(b, ())]
+        over = [z for a, bs in above.items() if lb in bs for z in present.get(a, ())]
+        out[k] = (bool(below) and h <= max(below)) or (bool(over) and h >= min(over))
+    return out
 
 
 def placement_scores(placed: np.ndarray, assembly: np.ndarray, cfg: FilterConfig
@@ -113,6 +139,10 @@ def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: Fi
     floating = ok & ~np.asarray(scores.contact, dtype=bool)
     stats.floating = int(floating.sum())
     ok &= ~floating
+    wrong_side = (np.zeros(m, dtype=bool) if scores.misordered is None
+                  else np.asarray(scores.misordered, dtype=bool))
+    stats.order = int((ok & wrong_side).sum())
+    ok &= ~wrong_side
 
     dim = latents.shape[1]
     chosen: list[int] = []
@@ -144,9 +174,10 @@ def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: Fi
     stats.kept = len(chosen)
     if len(chosen) < n:
         # Too few passed: fill with the least bad of the rest, farthest first, never empty;
-        # a wanted label (requested, or one the assembly lacks) before any placement concern.
+        # a wanted label (requested, or one the assembly lacks) before any placement concern,
+        # and a part on the wrong side of the assembly last of those.
         rest = [i for i in range(m) if i not in chosen and not empty[i]]
-        rest.sort(key=lambda i: (allowed is not None and not allowed[i],
+        rest.sort(key=lambda i: (allowed is not None and not allowed[i], bool(wrong_side[i]),
                                  bool(too_deep[i]), not scores.contact[i],
                                  -min_dist(i)))
         for i in rest[: n - len(chosen)]:

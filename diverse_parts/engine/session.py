@@ -74,13 +74,16 @@ def load_models(bundle: Path, device: str = "cpu") -> tuple[Models, dict]:
     use_aware = head == "assembly_aware" and "localizer" in mods
     localizer = mods["localizer"] if use_aware else mods["localizer_geometry_only"]
     labels = tuple(manifest.get("labels") or mods["classifier"].config.labels)
+    summary = manifest.get("dataset") or {}
     models = Models(autoencoder=mods["pcn"], localizer=localizer,
                     localizer_geometry=mods["localizer_geometry_only"], decoder=mods["decoder"],
                     classifier=mods["classifier"], psns=psns, labels=labels,
                     assembly_aware=use_aware,
                     refiner=mods.get("refiner") if use_aware else None,
                     placement_sampler=mods.get("placement_sampler") if use_aware else None,
-                    overlap_limit=dict((manifest.get("dataset") or {}).get("part_overlap") or {}))
+                    overlap_limit=dict(summary.get("part_overlap") or {}),
+                    label_above={lb: tuple(v)
+                                 for lb, v in (summary.get("label_above") or {}).items()})
     prior = mods.get("prior")
     return models, {"manifest": manifest, "prior": prior}
 
