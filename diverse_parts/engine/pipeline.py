@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import partial
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
@@ -523,7 +522,6 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         allowed = ~near if allowed is None else (allowed & ~near)
     scores = candidate_scores(models, cond, filters, labels, t, placed, asm32)
     names = [models.labels[int(lb)] for lb in labels]
-    order = partial(misordered, present=cond.present_heights, above=models.label_above)
     # Rank every candidate (filter-passing ones first, most diverse first); mesh down the
     # ranking until n meshes exist: the implicit decoder can find a part empty that the
     # voxel decoder did not.
@@ -537,7 +535,9 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     contact = ContactField.of(cond.grid) if filters.snap_voxels > 0 else None
     placement = RefinedPlacements(models, vox, s, t, cond.grid, asm32, filters, ranking, batch=n,
                                   limits=scores.limit,
-                                  order=lambda cand, tt: order([names[j] for j in cand], tt))
+                                  order=lambda cand, tt: misordered(
+                                      [names[j] for j in cand], tt, cond.present_heights,
+                                      models.label_above))
     suggestions: list[Suggestion] = []
     # Meshes of candidates that touched at 32^3 but whose decoded part stays detached after the
     # snap, or has a piece that touches nothing: handed back only if too few others mesh (at
