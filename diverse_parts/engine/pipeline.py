@@ -594,9 +594,6 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             stats.fallback += 1
         suggestions.append(sug)
         lap("decode_mesh", 0.3 + 0.7 * len(suggestions) / n)
-    for sug in held[:n - len(suggestions)]:
-        stats.fallback += 1
-        suggestions.append(sug)
     if not suggestions:
         raise AssemblyError(f"the {model} model produced no usable part for this assembly "
                             f"(all {m} candidates decoded empty); try another seed or model")
