@@ -425,8 +425,8 @@ def classify_parts(models: Models, assembly: Assembly, tris: list[np.ndarray],
     return heights
 
 
-# How many more candidate batches a round draws when too few candidates carry the label asked,
-# or too few of those pass the placement filters.
+# How many more candidate batches a round draws when too few candidates carry the label asked
+# on the right side of the assembly.
 EXTRA_LABEL_BATCHES = 3
 
 
@@ -490,14 +490,17 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         lap("place", 0.25)
         if wanted is None:
             break
-        _, lb, _, _, tb, pb, _ = batches[-1]
-        usable += int((np.isin(lb, wanted_ids) & candidate_scores(
-            models, cond, filters, lb, tb, pb, asm32).passing(filters)).sum())
+        _, lb, _, _, tb, _, _ = batches[-1]
+        usable += int((np.isin(lb, wanted_ids) & ~misordered(
+            [models.labels[int(i)] for i in lb], tb[:, 2].numpy(), cond.present_heights,
+            models.label_above)).sum())
         if usable >= n:
             break
     # A requested label is a promise: candidates of other labels are never handed back, so a
-    # rare label, or one whose candidates all break a placement rule (arms of a chair drawn
-    # under its seat), draws more batches before the round falls back on the least bad.
+    # rare label, or one drawn on the wrong side of the assembly (arms of a chair under its
+    # seat), draws more batches. Contact and overlap are left to the fallback: a thin neck top
+    # decodes too faintly at 32^3 to test contact, and drawing until a head "touches" it trades
+    # a head right on the neck for one beside it (guitar_0000 in the demo).
     z, labels, label_prob, s, t, placed, vox = (
         batches[0] if len(batches) == 1 else
         [np.concatenate(c) if isinstance(c[0], np.ndarray) else torch.cat(c)

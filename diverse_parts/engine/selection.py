@@ -68,12 +68,6 @@ class CandidateScores:
         """[m] bool: overlapping the assembly by more than the candidate's limit."""
         return self.overlap > (cfg.max_overlap if self.limit is None else self.limit)
 
-    def passing(self, cfg: FilterConfig) -> np.ndarray:
-        """[m] bool: non-empty and breaking no placement rule (what select_diverse keeps,
-        duplicates aside)."""
-        ok = (self.volume > 0) & ~self.overlaps(cfg) & np.asarray(self.contact, dtype=bool)
-        return ok if self.misordered is None else ok & ~np.asarray(self.misordered, dtype=bool)
-
 
 def overlap_limits(labels: list[str], learned: dict[str, float], cfg: FilterConfig
                    ) -> np.ndarray:
