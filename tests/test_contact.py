@@ -99,3 +99,26 @@ def test_suggestions_snap_onto_the_seat_and_can_be_told_not_to():
         assert wrong == sorted(wrong)
         assert a.filter_stats["detached"] >= 4 or detached == sorted(detached), gaps
     assert moved_any
+
+
+def test_the_demo_guitar_head_sits_on_its_neck():
+    """A neck's thin top decodes too faintly at 32^3 for the contact filter, so no head of the
+    demo guitar's head round touches it there. The round must still offer a head right on the
+    neck (drawing extra batches only for parts on the wrong side), not trade it for one that
+    "touches" at 32^3 beside the neck: session 20's regression, where the head stood 3 voxels
+    off."""
+    from diverse_parts.api import shape_seed
+    from diverse_parts.engine.session import Session
+
+    leaf = Session("guitar").synthesize(iterations=2, branching=1, seed=shape_seed(0, 0),
+                                        model="cimle")[0]
+    parts = {p.label: p for p in leaf.parts}
+    assert {"body", "neck", "head"} <= set(parts)
+    neck, head = parts["neck"], parts["head"]
+    assert head.scores["gap_voxels"] <= 1 and not head.scores["misordered"]
+    neck_top = neck.verts[:, 2].max()
+    # the head's mesh starts at the neck's top (within 2 voxels of the 64^3 grid) and rises
+    # from it, centred over the neck
+    assert abs(head.verts[:, 2].min() - neck_top) <= 2 / R
+    assert head.translation[2] > neck.translation[2]
+    assert np.linalg.norm(head.translation[:2] - neck.translation[:2]) < head.scale / 4
