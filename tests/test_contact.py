@@ -102,11 +102,11 @@ def test_suggestions_snap_onto_the_seat_and_can_be_told_not_to():
 
 
 def test_the_demo_guitar_head_sits_on_its_neck():
-    """A neck's thin top decodes too faintly at 32^3 for the contact filter, so no head of the
-    demo guitar's head round touches it there. The round must still offer a head right on the
-    neck (drawing extra batches only for parts on the wrong side), not trade it for one that
-    "touches" at 32^3 beside the neck: session 20's regression, where the head stood 3 voxels
-    off."""
+    """A neck's thin top pools away in the 32^3 assembly the contact filter tests, so no head
+    of the demo guitar's head round touches it there. The round must still offer a head right on
+    the neck (drawing extra batches only for parts on the wrong side), not trade it for one that
+    "touches" at 32^3 beside the neck: session 20's regression, whose head's foot stood 0.29
+    (18 voxels at 64^3) off the neck's top."""
     from diverse_parts.api import shape_seed
     from diverse_parts.engine.session import Session
 

@@ -498,9 +498,9 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             break
     # A requested label is a promise: candidates of other labels are never handed back, so a
     # rare label, or one drawn on the wrong side of the assembly (arms of a chair under its
-    # seat), draws more batches. Contact and overlap are left to the fallback: a thin neck top
-    # decodes too faintly at 32^3 to test contact, and drawing until a head "touches" it trades
-    # a head right on the neck for one beside it (guitar_0000 in the demo).
+    # seat), draws more batches. Contact and overlap are left to the fallback: a neck's thin top
+    # pools away in the 32^3 assembly that contact is tested on, and drawing until a head
+    # "touches" it traded a head right on the neck for one beside it (guitar_0000 in the demo).
     z, labels, label_prob, s, t, placed, vox = (
         batches[0] if len(batches) == 1 else
         [np.concatenate(c) if isinstance(c[0], np.ndarray) else torch.cat(c)
