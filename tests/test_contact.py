@@ -122,3 +122,22 @@ def test_the_demo_guitar_head_sits_on_its_neck():
     assert abs(head.verts[:, 2].min() - neck_top) <= 2 / R
     assert head.translation[2] > neck.translation[2]
     assert np.linalg.norm(head.translation[:2] - neck.translation[:2]) < head.scale / 4
+
+
+def test_legs_that_touch_with_one_leg_move_up_until_all_do():
+    """The gap snap sees the nearest leg only: with one leg touching and three stopping 3 voxels
+    short, the part moves straight up and no leg is left hanging, within the overlap limit."""
+    fl = field()
+    legs = [box((x - 0.03, y - 0.03, -0.45), (x + 0.03, y + 0.03, -0.05 - (0 if k == 0 else 3) / R))
+            for k, (x, y) in enumerate((x, y) for x in (-0.25, 0.25) for y in (-0.25, 0.25))]
+    v = np.concatenate([lv for lv, _ in legs])
+    f = np.concatenate([lf + 8 * k for k, (_, lf) in enumerate(legs)])
+    assert detached_pieces(fl, box_grid(v, f, R)) == 3
+    got = snap(fl, v, f, max_gap=4, max_overlap=0.1)
+    assert got.detached == 0 and got.gap <= 1
+    assert got.shift[2] > 0 and abs(got.shift[:2]).max() == 0 and got.shift[2] <= 4 / R
+    moved = box_grid(v + got.shift, f, R)
+    assert detached_pieces(fl, moved) == 0 and gap_and_overlap(fl, moved)[1] <= 0.1
+    # a limit the move would break leaves the part where it was
+    tight = snap(fl, v, f, max_gap=4, max_overlap=0.0)
+    assert tight.detached == 3 and not tight.shift.any()

@@ -101,4 +101,41 @@ def snap(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: flo
             if g2 <= 1.0 and ov <= max_overlap:
                 part, gap, move = moved, g2, k
                 break
-    return Snap(move / res, gap, detached_pieces(field, part))
+    pieces = detached_pieces(field, part)
+    if pieces and gap <= 1.0:
+        k, pieces = attach_pieces(field, part, max_gap, max_overlap, pieces)
+        move = move + k
+    return Snap(move / res, gap, pieces)
+
+
+def attach_pieces(field: ContactField, part: np.ndarray, max_gap: float, max_overlap: float,
+                  pieces: int) -> tuple[np.ndarray, int]:
+    """(whole-voxel shift, detached pieces after it): the shortest shift within ``max_gap``
+    that leaves the fewest pieces of a touching part detached, overlapping the assembly by at
+    most ``max_overlap``. Why: a set of legs touches the seat with one leg while the others
+    stop 2-3 voxels short of it; the gap snap sees only the nearest leg."""
+    res = part.shape[0]
+    lab, n = ndimage.label(part, np.ones((3, 3, 3)))
+    cells = np.argwhere(part)
+    ids = lab[part] - 1
+    r = int(np.floor(max_gap))
+    steps = np.array([(x, y, z) for x in range(-r, r + 1) for y in range(-r, r + 1)
+                      for z in range(-r, r + 1) if 0 < x * x + y * y + z * z <= max_gap ** 2])
+    steps = steps[np.argsort((steps ** 2).sum(1), kind="stable")]
+    best, best_k = pieces, np.zeros(3, np.int64)
+    for k in steps:
+        c = cells + k
+        keep = ((c >= 0) & (c < res)).all(1)
+        if not keep.all():
+            continue  # part of it would leave the box
+        d = field.distance[c[:, 0], c[:, 1], c[:, 2]]
+        if (d == 0).sum() > max_overlap * len(c) or d.min() > 1.0:
+            continue
+        near = np.full(n, np.inf)
+        np.minimum.at(near, ids, d)
+        left = int((near > 1.0).sum())
+        if left < best:
+            best, best_k = left, k.astype(np.int64)
+            if best == 0:
+                break
+    return best_k, best
