@@ -425,8 +425,8 @@ def classify_parts(models: Models, assembly: Assembly, tris: list[np.ndarray],
     return heights
 
 
-# How many more candidate batches a round draws when too few candidates carry the label asked
-# on the right side of the assembly.
+# How many more candidate batches a round draws when too few candidates carry the label asked,
+# decode to something at 32^3 and sit on the right side of the assembly.
 EXTRA_LABEL_BATCHES = 3
 
 
@@ -490,8 +490,9 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         lap("place", 0.25)
         if wanted is None:
             break
-        _, lb, _, _, tb, _, _ = batches[-1]
-        usable += int((np.isin(lb, wanted_ids) & ~misordered(
+        _, lb, _, _, tb, pb, _ = batches[-1]
+        decoded = (pb[:, 0].numpy() >= filters.occupancy).reshape(len(lb), -1).any(1)
+        usable += int((np.isin(lb, wanted_ids) & decoded & ~misordered(
             [models.labels[int(i)] for i in lb], tb[:, 2].numpy(), cond.present_heights,
             models.label_above)).sum())
         if usable >= n:
