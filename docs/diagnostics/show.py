@@ -1,0 +1,17 @@
+"""Render synthesized shapes (evaluation seeds) with their legs' pieces: show.py CAT PSN K..."""
+import sys, numpy as np, torch
+sys.path.insert(0, '.')
+import bpy
+from weights_tools.evaluate import open_session
+from weights_tools.dataset import load_dataset
+from diverse_parts.render import render_contact_sheet
+cat, psn, ks = sys.argv[1], sys.argv[2], [int(a) for a in sys.argv[3:]]
+s = open_session(cat, f'diverse_parts/weights/{cat}')
+ds = load_dataset(f'data/{cat}')
+shapes, names = [], []
+for k in ks:
+    sh = ds.test_shapes[k]
+    leaf = s.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1, seed=k, model=psn)[0]
+    shapes.append([(p.verts, p.faces, p.label) for p in leaf.parts])
+    names.append(f"{k}: " + ",".join(f"{p.label[:2]}{int(p.scores['detached_pieces'])}" for p in leaf.parts[1:]))
+render_contact_sheet(shapes, "/tmp/s21/show.png", cols=4, tile=300, names=names)
