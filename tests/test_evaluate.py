@@ -128,6 +128,20 @@ def shape_ae(ds):
     return B.train_shape_ae(ds, seconds=1.5, cfg=SMALL_AE, log=lambda m: None)
 
 
+def test_parts_off_counts_shapes_and_labels_left_off():
+    """A part more than a voxel away, or with a piece touching nothing, is off; failed
+    syntheses are neither counted nor in the denominator."""
+    assert not E.part_off({"gap_voxels": 1.0, "detached_pieces": 0})
+    assert E.part_off({"gap_voxels": 1.5, "detached_pieces": 0})
+    assert E.part_off({"gap_voxels": 0.0, "detached_pieces": 2})
+    pts = np.zeros((E.SURFACE_POINTS, 3))
+    sets = [E.Synthesized(pts, ["legs"]), None, E.Synthesized(pts, []),
+            E.Synthesized(pts, ["legs", "back"])]
+    assert E.parts_off(sets) == {"shapes": 2, "of": 3, "by_label": {"back": 1, "legs": 2}}
+    gen, failed = E.stack_synthesized(sets)
+    assert gen.shape == (3, E.SURFACE_POINTS, 3) and failed == 1
+
+
 def test_shape_ae_baseline_roundtrip(ds, shape_ae, tmp_path):
     model, info = shape_ae
     assert info["epochs"] >= 1 and info["gan_steps"] >= 1
@@ -331,6 +345,14 @@ def test_cli_on_three_shapes(tmp_path):
     assert set(r["placement_failures"]) == {"assembly_aware", "geometry_only"}
     assert all(0 <= k <= 3 for k in r["placement_failures"].values())
     assert r["details"]["diversity"]["cimle"]["rounds"] == 3
+    for psn in ("cimle", "cgan"):  # every shape is synthesized or failed; off ones are counted
+        row = r["details"]["synthesis"][psn]
+        assert row["parts_off"]["of"] + row["failed"] == 3
+        assert sum(row["parts_off"]["by_label"].values()) >= row["parts_off"]["shapes"]
+    assert "| cimle | %d | %d / %d |" % (r["details"]["synthesis"]["cimle"]["failed"],
+                                         r["details"]["synthesis"]["cimle"]["parts_off"]["shapes"],
+                                         r["details"]["synthesis"]["cimle"]["parts_off"]["of"]
+                                         ) in R.render_section("chair", r["details"])
     mm = r["details"]["models"]
     assert 0 < mm["placed_iou"] <= mm["placed_iou_ceiling"] + 0.05 and mm["pcn_iou"] > 0.3
     # placed IoU is of the decoder's part (what a suggestion's mesh is); the voxel one beside it

@@ -210,6 +210,19 @@ def render_section(category: str, r: dict) -> str:
                      f"{_f(v.get('jsd_e2'), '.3f')} | {_f(v.get('nna_pct'), '.0f')} | "
                      f"{_f(v.get('novelty_mean_nn_e3'), '.3f')} | {_f(v.get('copy_pct'), '.0f')}"
                      f" | {' / '.join(map(str, p)) + tag if p else '-'} |")
+        off = {k: v for k, v in syn.items() if "parts_off" in v}
+        if off:  # what COV cannot see: a shape whose legs hang under the seat still covers one
+            L += ["", "Parts off the rest in the table's synthesized shapes: an added part that, "
+                  "after the contact snap, is more than one voxel (64^3) from the assembly or "
+                  "has a piece (26-connected) touching nothing. Failed: the synthesis stopped "
+                  "(no usable suggestion in a round); those shapes are not in the table.", "",
+                  "| method | failed | shapes with a part off | parts off, by label |",
+                  "|---|---|---|---|"]
+            for k, v in off.items():
+                po = v["parts_off"]
+                labels = ", ".join(f"{n} {c}" for n, c in po["by_label"].items()) or "-"
+                L.append(f"| {k} | {v.get('failed', 0)} | {po['shapes']} / {po['of']} | "
+                         f"{labels} |")
         spread = {k: v["seeds"] for k, v in syn.items() if "seeds" in v}
         if spread:
             k0 = next(iter(spread.values()))

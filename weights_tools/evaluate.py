@@ -40,7 +40,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from collections import Counter
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -343,12 +344,23 @@ def ground_truth_rounds(ds, shapes: np.ndarray, bank: PartBank) -> list[dict]:
 
 # ---- 3. shape synthesis -----------------------------------------------------------------------
 
+class Synthesized(NamedTuple):
+    points: np.ndarray      # [SURFACE_POINTS, 3], normalised
+    off: list[str]          # labels of the added parts left off the rest
+
+
+def part_off(scores: dict) -> bool:
+    """An added part that, after the contact snap, stays more than a voxel (64^3) from the
+    assembly or has a piece touching nothing (three legs hanging under the seat)."""
+    return scores.get("gap_voxels", 0.0) > 1.0 or scores.get("detached_pieces", 0) > 0
+
+
 def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
                  ranks: Sequence[int] | None = None, offset: int = 0
-                 ) -> list[np.ndarray | None]:
-    """Point sets of synthesized shapes (None where synthesis failed); the k-th has the k-th
-    test shape's part count and seed k + ``offset`` (``ranks``, default 0..)."""
-    out: list[np.ndarray | None] = []
+                 ) -> list[Synthesized | None]:
+    """Synthesized shapes (None where synthesis failed); the k-th has the k-th test shape's
+    part count and seed k + ``offset`` (``ranks``, default 0..)."""
+    out: list[Synthesized | None] = []
     for k, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
         k = int(k) + int(offset)
         n_parts = len(ds.parts_of_shape(int(sh)))
@@ -357,14 +369,22 @@ def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
         except AssemblyError:
             out.append(None)
             continue
-        out.append(shape_points([(s.verts, s.faces) for s in leaf.parts], seed=k))
+        out.append(Synthesized(shape_points([(s.verts, s.faces) for s in leaf.parts], seed=k),
+                               [p.label for p in leaf.parts[1:] if part_off(p.scores)]))
     return out
 
 
-def stack_synthesized(sets: list[np.ndarray | None]) -> tuple[np.ndarray, int]:
+def stack_synthesized(sets: list[Synthesized | None]) -> tuple[np.ndarray, int]:
     """(stacked point sets of the shapes that synthesized, number that failed)."""
-    ok = [x for x in sets if x is not None]
+    ok = [x.points for x in sets if x is not None]
     return (np.stack(ok) if ok else np.zeros((0, SURFACE_POINTS, 3))), len(sets) - len(ok)
+
+
+def parts_off(sets: list[Synthesized | None]) -> dict:
+    """How many synthesized shapes have a part off the rest, and those parts by label."""
+    ok = [x for x in sets if x is not None]
+    return {"shapes": sum(1 for x in ok if x.off), "of": len(ok),
+            "by_label": dict(sorted(Counter(l for x in ok for l in x.off).items()))}
 
 
 def synth_retrieval(retr: B.Retrieval, ds, shapes: np.ndarray) -> np.ndarray:
@@ -675,7 +695,7 @@ def _worker_rounds(psn: str, ranks: list[int], shapes: list[int], bank: PartBank
 
 
 def _worker_synth(psn: str, ranks: list[int], shapes: list[int], offset: int = 0
-                  ) -> tuple[list[np.ndarray | None], float]:
+                  ) -> tuple[list[Synthesized | None], float]:
     w, t0 = _WORKER, time.perf_counter()
     out = synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks, offset)
     return out, time.perf_counter() - t0
@@ -907,10 +927,12 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
     psn_rows = {}
     for psn in st.psns:
         first, *more = jobs[psn]
-        gen, failed = stack_synthesized(first.result())
+        sets = first.result()
+        gen, failed = stack_synthesized(sets)
         st.worker_time(f"synthesis_{psn}", first)
         t0 = time.perf_counter()
-        psn_rows[psn] = {**score_synthesis(gen, ctx), "failed": failed}
+        psn_rows[psn] = {**score_synthesis(gen, ctx), "failed": failed,
+                         "parts_off": parts_off(sets)}
         st.lap(f"synthesis_{psn}_scoring", t0)
         if more:
             runs = [psn_rows[psn]]
