@@ -349,10 +349,9 @@ def test_cli_on_three_shapes(tmp_path):
         row = r["details"]["synthesis"][psn]
         assert row["parts_off"]["of"] + row["failed"] == 3
         assert sum(row["parts_off"]["by_label"].values()) >= row["parts_off"]["shapes"]
-    assert "| cimle | %d | %d / %d |" % (r["details"]["synthesis"]["cimle"]["failed"],
-                                         r["details"]["synthesis"]["cimle"]["parts_off"]["shapes"],
-                                         r["details"]["synthesis"]["cimle"]["parts_off"]["of"]
-                                         ) in R.render_section("chair", r["details"])
+    row = r["details"]["synthesis"]["cimle"]
+    assert (f"| cimle | {row['failed']} | {row['parts_off']['shapes']} / "
+            f"{row['parts_off']['of']} |") in R.render_section("chair", r["details"])
     mm = r["details"]["models"]
     assert 0 < mm["placed_iou"] <= mm["placed_iou_ceiling"] + 0.05 and mm["pcn_iou"] > 0.3
     # placed IoU is of the decoder's part (what a suggestion's mesh is); the voxel one beside it

@@ -37,10 +37,10 @@ import multiprocessing
 import os
 import sys
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from collections import Counter
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np

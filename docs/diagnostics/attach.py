@@ -4,7 +4,7 @@ of the k-th test shape). Run from a checkout: attach.py CAT PSN N"""
 import sys, json, numpy as np, torch
 sys.path.insert(0, '.')
 from collections import Counter
-from weights_tools.evaluate import open_session
+from weights_tools.evaluate import open_session, part_off
 from weights_tools.dataset import load_dataset
 torch.set_num_threads(1)
 cat, psn, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -17,7 +17,7 @@ for k, sh in enumerate(ds.test_shapes[:n]):
     bad = False
     for p in leaf.parts[1:]:
         parts[p.label] += 1
-        if p.scores["gap_voxels"] > 1 or p.scores["detached_pieces"]:
+        if part_off(p.scores):
             off[p.label] += 1
             bad = True
     shapes_off += bad
