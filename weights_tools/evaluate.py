@@ -49,7 +49,7 @@ from scipy import ndimage
 
 from diverse_parts.engine import weights as engine_weights
 from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
-from diverse_parts.engine.contact import box_grid
+from diverse_parts.engine.contact import box_grid, left_off
 from diverse_parts.engine.models.pcn import prepare_volume
 
 from . import baselines as B
@@ -350,9 +350,9 @@ class Synthesized(NamedTuple):
 
 
 def part_off(scores: dict) -> bool:
-    """An added part that, after the contact snap, stays more than a voxel (64^3) from the
-    assembly or has a piece touching nothing (three legs hanging under the seat)."""
-    return scores.get("gap_voxels", 0.0) > 1.0 or scores.get("detached_pieces", 0) > 0
+    """An added part that the round's own rule (``contact.left_off``) finds off the assembly
+    after the contact snap, read from its suggestion's scores."""
+    return left_off(scores.get("gap_voxels", 0.0), scores.get("detached_pieces", 0))
 
 
 def synth_shapes(session, ds, shapes: np.ndarray, psn: str,

@@ -74,6 +74,13 @@ def detached_pieces(field: ContactField, part: np.ndarray) -> int:
     return int((near[1:] > 1.0).sum())
 
 
+def left_off(gap: float, pieces: int) -> bool:
+    """A placed part still off the assembly after the snap: more than a voxel away, or with a
+    piece that touches nothing (legs hanging under a seat). Rounds hold such parts back; the
+    evaluation counts them."""
+    return gap > 1.0 or pieces > 0
+
+
 @dataclass
 class Snap:
     shift: np.ndarray   # shape-frame translation [3] (whole voxels)

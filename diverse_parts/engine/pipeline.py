@@ -27,7 +27,7 @@ import torch
 
 from . import frames
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
-from .contact import ContactField, snap
+from .contact import ContactField, left_off, snap
 from .extract import COARSE, extract_part_mesh
 from .meshing import MeshingError
 from .models.pcn import prepare_volume
@@ -588,7 +588,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
                     "misordered": bool(scores.misordered[i]),
                     "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap),
                     "detached_pieces": int(pieces)})
-        if rank < passing and (gap > 1.0 or pieces) and len(held) < max(n, 4):
+        if rank < passing and left_off(gap, pieces) and len(held) < max(n, 4):
             held.append(sug)
             stats.detached += 1
             continue
