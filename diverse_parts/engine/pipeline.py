@@ -435,17 +435,27 @@ class NoPartError(AssemblyError):
 
 
 def candidate_scores(models: Models, cond: Condition, filters: FilterConfig, labels: np.ndarray,
-                     t: torch.Tensor, placed: torch.Tensor, asm32: np.ndarray
-                     ) -> CandidateScores:
+                     t: torch.Tensor, placed: torch.Tensor, asm32: np.ndarray,
+                     fine: np.ndarray | None = None) -> CandidateScores:
     """Step 7's scores of candidates (label ids ``labels``, translations ``t``, placed volumes
     ``placed [m,1,32,32,32]``) against the assembly at 32^3: overlap within their label's limit,
-    contact, the label order."""
+    contact, the label order. ``fine [m,64,64,64]``: the same volumes placed on the 64^3 shape
+    grid, where contact and emptiness are judged instead: at 32^3 a leg or a neck's top,
+    a voxel thin, resamples below the occupancy level and reads as empty or floating."""
     names = [models.labels[int(lb)] for lb in labels]
     scores = placement_scores(placed[:, 0].numpy(), asm32, filters)
+    if fine is not None:
+        f = placement_scores(fine, cond.grid, filters, reach=filters.fine_contact_reach())
+        scores.contact, scores.volume = f.contact, f.volume
     scores.limit = overlap_limits(names, models.overlap_limit, filters)
     scores.misordered = misordered(names, t[:, 2].numpy(), cond.present_heights,
                                    models.label_above)
     return scores
+
+
+def placed_fine(vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> np.ndarray:
+    """Voxel reconstructions ``[m,1,32,32,32]`` placed at (s, t) on the 64^3 shape grid."""
+    return frames.place_volume(vox, s, t, out_res=GRID)[:, 0].numpy()
 
 
 def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
@@ -490,8 +500,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         lap("place", 0.25)
         if wanted is None:
             break
-        _, lb, _, _, tb, pb, _ = batches[-1]
-        decoded = (pb[:, 0].numpy() >= filters.occupancy).reshape(len(lb), -1).any(1)
+        _, lb, _, sb, tb, _, vb = batches[-1]
+        decoded = (placed_fine(vb, sb, tb) >= filters.occupancy).reshape(len(lb), -1).any(1)
         usable += int((np.isin(lb, wanted_ids) & decoded & ~misordered(
             [models.labels[int(i)] for i in lb], tb[:, 2].numpy(), cond.present_heights,
             models.label_above)).sum())
@@ -524,7 +534,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         d = np.linalg.norm(z.numpy()[:, None] - ex[None], axis=2).min(1) / np.sqrt(z.shape[1])
         near = d < filters.min_latent_distance
         allowed = ~near if allowed is None else (allowed & ~near)
-    scores = candidate_scores(models, cond, filters, labels, t, placed, asm32)
+    scores = candidate_scores(models, cond, filters, labels, t, placed, asm32,
+                              fine=placed_fine(vox, s, t))
     names = [models.labels[int(lb)] for lb in labels]
     # Rank every candidate (filter-passing ones first, most diverse first); mesh down the
     # ranking until n meshes exist: the implicit decoder can find a part empty that the

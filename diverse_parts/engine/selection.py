@@ -35,6 +35,10 @@ class FilterConfig:
         71 parts fell back)."""
         return self.contact_voxels + math.ceil(self.snap_voxels / 2)
 
+    def fine_contact_reach(self) -> int:
+        """``contact_reach`` on the 64^3 shape grid: twice the 32^3 contact, plus the snap."""
+        return 2 * self.contact_voxels + math.ceil(self.snap_voxels)
+
 
 @dataclass
 class FilterStats:
@@ -93,15 +97,17 @@ def misordered(labels: Sequence[str], heights: np.ndarray,
     return out
 
 
-def placement_scores(placed: np.ndarray, assembly: np.ndarray, cfg: FilterConfig
-                     ) -> CandidateScores:
-    """Scores of placed candidates ``[m, R, R, R]`` (probabilities) against the assembly grid."""
+def placement_scores(placed: np.ndarray, assembly: np.ndarray, cfg: FilterConfig,
+                     reach: int | None = None) -> CandidateScores:
+    """Scores of placed candidates ``[m, R, R, R]`` (probabilities) against the assembly grid;
+    ``reach``: dilation steps that count as touching (default ``cfg.contact_reach()``, 32^3)."""
     occ = placed >= cfg.occupancy
     vol = occ.reshape(len(occ), -1).sum(1)
     inside = (occ & assembly[None]).reshape(len(occ), -1).sum(1)
     overlap = np.where(vol > 0, inside / np.maximum(vol, 1), 0.0)
     if assembly.any():
-        near = ndimage.binary_dilation(assembly, iterations=cfg.contact_reach())
+        near = ndimage.binary_dilation(
+            assembly, iterations=cfg.contact_reach() if reach is None else reach)
         contact = (occ & near[None]).reshape(len(occ), -1).any(1)
     else:
         contact = np.ones(len(occ), dtype=bool)  # nothing to touch yet
