@@ -115,6 +115,23 @@ def test_initial_parts_and_synthesis(session):
     assert all(sorted(p.label for p in s.parts) == ["back", "legs", "seat"] for s in shapes)
 
 
+def test_a_shape_left_with_a_part_off_is_grown_again(session):
+    """The demo's first chair (cIMLE): its seat leaves every legs candidate broken under it,
+    in every growth from that seat. Synthesis grows the shape again from a derived seed and
+    hands back a whole chair; asked for no retries, it hands back the broken one."""
+    from diverse_parts.api import shape_seed
+
+    seed = shape_seed(0, 0)
+    broken = session.synthesize(iterations=3, seed=seed, model="cimle", retries=0)[0]
+    assert broken.attempt == 0 and broken.parts_off() == ["legs"]
+    whole = session.synthesize(iterations=3, seed=seed, model="cimle")[0]
+    assert whole.attempt >= 1 and whole.parts_off() == []
+    assert {p.label for p in whole.parts} >= {"seat", "back", "legs"}
+    assert all(p.scores["gap_voxels"] <= 1 for p in whole.parts[1:])
+    with pytest.raises(AssemblyError, match="retries"):
+        session.synthesize(iterations=1, seed=seed, retries=-1)
+
+
 def test_a_round_can_ask_for_any_of_several_labels(session):
     rnd = session.suggest(Assembly([seat()]), n=6, seed=3, label=("back", "legs"))
     assert rnd.label == ("back", "legs")

@@ -130,14 +130,17 @@ def shape_ae(ds):
 
 def test_parts_off_counts_shapes_and_labels_left_off():
     """A part more than a voxel away, or with a piece touching nothing, is off; failed
-    syntheses are neither counted nor in the denominator."""
-    assert not E.part_off({"gap_voxels": 1.0, "detached_pieces": 0})
-    assert E.part_off({"gap_voxels": 1.5, "detached_pieces": 0})
-    assert E.part_off({"gap_voxels": 0.0, "detached_pieces": 2})
+    syntheses are neither counted nor in the denominator; regrown shapes are counted."""
+    from diverse_parts.engine.contact import left_off
+
+    assert not left_off(1.0, 0)
+    assert left_off(1.5, 0)
+    assert left_off(0.0, 2)
     pts = np.zeros((E.SURFACE_POINTS, 3))
-    sets = [E.Synthesized(pts, ["legs"]), None, E.Synthesized(pts, []),
+    sets = [E.Synthesized(pts, ["legs"], 2), None, E.Synthesized(pts, [], 1),
             E.Synthesized(pts, ["legs", "back"])]
-    assert E.parts_off(sets) == {"shapes": 2, "of": 3, "by_label": {"back": 1, "legs": 2}}
+    assert E.parts_off(sets) == {"shapes": 2, "of": 3, "by_label": {"back": 1, "legs": 2},
+                                 "regrown": 2}
     gen, failed = E.stack_synthesized(sets)
     assert gen.shape == (3, E.SURFACE_POINTS, 3) and failed == 1
 
@@ -349,9 +352,11 @@ def test_cli_on_three_shapes(tmp_path):
         row = r["details"]["synthesis"][psn]
         assert row["parts_off"]["of"] + row["failed"] == 3
         assert sum(row["parts_off"]["by_label"].values()) >= row["parts_off"]["shapes"]
+        assert 0 <= row["parts_off"]["regrown"] <= row["parts_off"]["of"]
     row = r["details"]["synthesis"]["cimle"]
-    assert (f"| cimle | {row['failed']} | {row['parts_off']['shapes']} / "
-            f"{row['parts_off']['of']} |") in R.render_section("chair", r["details"])
+    assert (f"| cimle | {row['failed']} | {row['parts_off']['regrown']} | "
+            f"{row['parts_off']['shapes']} / {row['parts_off']['of']} |"
+            ) in R.render_section("chair", r["details"])
     mm = r["details"]["models"]
     assert 0 < mm["placed_iou"] <= mm["placed_iou_ceiling"] + 0.05 and mm["pcn_iou"] > 0.3
     # placed IoU is of the decoder's part (what a suggestion's mesh is); the voxel one beside it

@@ -215,14 +215,17 @@ def render_section(category: str, r: dict) -> str:
             L += ["", "Parts off the rest in the table's synthesized shapes: an added part that, "
                   "after the contact snap, is more than one voxel (64^3) from the assembly or "
                   "has a piece (26-connected) touching nothing. Failed: the synthesis stopped "
-                  "(no usable suggestion in a round); those shapes are not in the table.", "",
-                  "| method | failed | shapes with a part off | parts off, by label |",
-                  "|---|---|---|---|"]
+                  "(no usable suggestion in a round); those shapes are not in the table. "
+                  "Regrown: shapes whose first growth left a part off and that synthesis grew "
+                  "again from the same initial part with other round seeds (at most twice; "
+                  "the first whole growth is kept, else the one with fewest parts off).", "",
+                  "| method | failed | regrown | shapes with a part off | parts off, by label |",
+                  "|---|---|---|---|---|"]
             for k, v in off.items():
                 po = v["parts_off"]
                 labels = ", ".join(f"{n} {c}" for n, c in po["by_label"].items()) or "-"
-                L.append(f"| {k} | {v.get('failed', 0)} | {po['shapes']} / {po['of']} | "
-                         f"{labels} |")
+                L.append(f"| {k} | {v.get('failed', 0)} | {_f(po.get('regrown'), 'd')} | "
+                         f"{po['shapes']} / {po['of']} | {labels} |")
         spread = {k: v["seeds"] for k, v in syn.items() if "seeds" in v}
         if spread:
             k0 = next(iter(spread.values()))

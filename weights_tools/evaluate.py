@@ -49,7 +49,7 @@ from scipy import ndimage
 
 from diverse_parts.engine import weights as engine_weights
 from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
-from diverse_parts.engine.contact import box_grid, left_off
+from diverse_parts.engine.contact import box_grid
 from diverse_parts.engine.models.pcn import prepare_volume
 
 from . import baselines as B
@@ -347,12 +347,7 @@ def ground_truth_rounds(ds, shapes: np.ndarray, bank: PartBank) -> list[dict]:
 class Synthesized(NamedTuple):
     points: np.ndarray      # [SURFACE_POINTS, 3], normalised
     off: list[str]          # labels of the added parts left off the rest
-
-
-def part_off(scores: dict) -> bool:
-    """An added part that the round's own rule (``contact.left_off``) finds off the assembly
-    after the contact snap, read from its suggestion's scores."""
-    return left_off(scores.get("gap_voxels", 0.0), scores.get("detached_pieces", 0))
+    attempt: int = 0        # > 0: grown again after a growth with a part off
 
 
 def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
@@ -370,7 +365,7 @@ def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
             out.append(None)
             continue
         out.append(Synthesized(shape_points([(s.verts, s.faces) for s in leaf.parts], seed=k),
-                               [p.label for p in leaf.parts[1:] if part_off(p.scores)]))
+                               leaf.parts_off(), leaf.attempt))
     return out
 
 
@@ -381,10 +376,12 @@ def stack_synthesized(sets: list[Synthesized | None]) -> tuple[np.ndarray, int]:
 
 
 def parts_off(sets: list[Synthesized | None]) -> dict:
-    """How many synthesized shapes have a part off the rest, and those parts by label."""
+    """How many synthesized shapes have a part off the rest, those parts by label, and how many
+    were grown again (``Session.synthesize``'s retries)."""
     ok = [x for x in sets if x is not None]
     return {"shapes": sum(1 for x in ok if x.off), "of": len(ok),
-            "by_label": dict(sorted(Counter(l for x in ok for l in x.off).items()))}
+            "by_label": dict(sorted(Counter(l for x in ok for l in x.off).items())),
+            "regrown": sum(1 for x in ok if x.attempt)}
 
 
 def synth_retrieval(retr: B.Retrieval, ds, shapes: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ import torch
 
 from . import label_plan, pipeline
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
+from .contact import left_off
 from .pipeline import Models, Round, Suggestion
 from .selection import FilterConfig
 from .weights import WeightsError, load_bundle
@@ -92,6 +93,13 @@ def load_models(bundle: Path, device: str = "cpu") -> tuple[Models, dict]:
 class SynthesizedShape:
     parts: list[Suggestion]
     path: tuple[int, ...]  # branch taken at each iteration (for synthesis trees)
+    attempt: int = 0       # 0: grown from the seed's own rounds; k: the k-th regrowth
+
+    def parts_off(self) -> list[str]:
+        """Labels of the added parts left off the rest after the contact snap
+        (``contact.left_off``: more than a voxel away, or with a piece touching nothing)."""
+        return [p.label for p in self.parts[1:]
+                if left_off(p.scores.get("gap_voxels", 0.0), p.scores.get("detached_pieces", 0))]
 
 
 class Session:
@@ -212,7 +220,7 @@ class Session:
 
     def synthesize(self, iterations: int = 3, branching: int = 1, seed: int = 0,
                    model: str = "cimle", start_label: str | None = None,
-                   resolution: int = 64) -> list[SynthesizedShape]:
+                   resolution: int = 64, retries: int = 2) -> list[SynthesizedShape]:
         """The paper's iterative loop with automated selection: one initial part, then
         ``iterations`` rounds; each shape so far grows into ``branching`` shapes per round
         (suggestions drawn farthest-point, so branches differ).
@@ -223,16 +231,50 @@ class Session:
         shape lacks (the PSN's candidates pick which); a shape stops growing when it has them
         all. Bundles without recorded frequencies let each round take any missing label, and
         stop a shape when a round offers only labels it already has. Returns every leaf
-        shape."""
+        shape.
+
+        With ``branching`` 1, a shape that ends with a part off the rest
+        (``SynthesizedShape.parts_off``), or whose growth fails, is grown again from a seed
+        derived from ``seed`` (another initial part, label plan and rounds), up to
+        ``retries`` times: the first whole one is kept, else the one with the fewest parts off
+        (the earliest on a tie); if every growth fails, the first error is raised.
+        Some initial parts leave a PSN no attached candidate at all (every legs latent for a
+        high, wide seat decodes to broken legs under it), so neither re-ranking within the
+        round nor other picks in the rounds from that part mend them."""
         if iterations < 0 or branching < 1:
             raise AssemblyError("iterations must be >= 0 and branching >= 1")
+        if retries < 0:
+            raise AssemblyError("retries must be >= 0")
+        best, first_error = None, None
+        for attempt in range(retries + 1 if branching == 1 else 1):
+            try:
+                got = self._grow(iterations, branching, seed, model, start_label, resolution,
+                                 attempt)
+            except AssemblyError as exc:  # a growth that fails loses nothing: try the next
+                first_error = first_error or exc
+                continue
+            if best is None or len(got[0].parts_off()) < len(best[0].parts_off()):
+                best = got
+            if not best[0].parts_off():
+                break
+        if best is None:
+            raise first_error
+        return best
+
+    def _grow(self, iterations: int, branching: int, seed: int, model: str,
+              start_label: str | None, resolution: int, attempt: int
+              ) -> list[SynthesizedShape]:
+        """``synthesize``'s growth; ``attempt`` > 0 grows from a seed derived from ``seed``
+        (attempt 0 is the seed itself, so shapes that grow whole do not change)."""
+        if attempt:
+            seed = int(np.random.SeedSequence([seed, 7, attempt]).generate_state(1)[0])
         start = self.initial_parts(1, seed, start_label or self.labels[0],
                                    resolution=resolution)[0]
         freq = label_plan.frequency_of(self.manifest)
         plan = None if freq is None else label_plan.label_set(
             start.label, 1 + iterations, freq, np.random.default_rng([seed, 1]))
         frame = Frame((0.0, 0.0, 0.0), 1.0)
-        leaves = [SynthesizedShape([start], ())]
+        leaves = [SynthesizedShape([start], (), attempt)]
         for it in range(iterations):
             grown = []
             for k, leaf in enumerate(leaves):
@@ -258,6 +300,6 @@ class Session:
                 if not new:
                     grown.append(leaf)
                 for b, sug in enumerate(new):
-                    grown.append(SynthesizedShape(leaf.parts + [sug], leaf.path + (b,)))
+                    grown.append(SynthesizedShape(leaf.parts + [sug], leaf.path + (b,), attempt))
             leaves = grown
         return leaves

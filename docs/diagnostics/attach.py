@@ -4,7 +4,7 @@ of the k-th test shape). Run from a checkout: attach.py CAT PSN N"""
 import sys, json, numpy as np, torch
 sys.path.insert(0, '.')
 from collections import Counter
-from weights_tools.evaluate import open_session, part_off
+from weights_tools.evaluate import open_session
 from weights_tools.dataset import load_dataset
 torch.set_num_threads(1)
 cat, psn, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -14,12 +14,8 @@ parts, off, shapes_off = Counter(), Counter(), 0
 for k, sh in enumerate(ds.test_shapes[:n]):
     n_parts = len(ds.parts_of_shape(int(sh)))
     leaf = s.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn)[0]
-    bad = False
-    for p in leaf.parts[1:]:
-        parts[p.label] += 1
-        if part_off(p.scores):
-            off[p.label] += 1
-            bad = True
-    shapes_off += bad
+    parts.update(p.label for p in leaf.parts[1:])
+    off.update(leaf.parts_off())
+    shapes_off += bool(leaf.parts_off())
 print(json.dumps({"category": cat, "psn": psn, "shapes": n, "shapes_with_a_part_off": shapes_off,
                   "off": dict(off), "parts": dict(parts)}))

@@ -1,3 +1,4 @@
+"""Trace the rounds of the demo's k-th shape: dbg_legs.py K [PSN]"""
 import sys, numpy as np, torch
 from scipy import ndimage
 sys.path.insert(0, '.')
@@ -8,8 +9,8 @@ s = Session('chair')
 orig_sd = pipeline.select_diverse
 orig_cs = pipeline.candidate_scores
 cap = {}
-def cs(models, cond, filters, labels, t, placed, asm32):
-    sc = orig_cs(models, cond, filters, labels, t, placed, asm32)
+def cs(models, cond, filters, labels, t, placed, asm32, fine=None):
+    sc = orig_cs(models, cond, filters, labels, t, placed, asm32, fine=fine)
     cap.update(labels=labels, placed=placed, asm32=asm32, sc=sc)
     return sc
 def sd(lat, n, scores, cfg, allowed=None, existing=None):

@@ -1,11 +1,12 @@
-"""Render synthesized shapes (evaluation seeds) with their legs' pieces: show.py CAT PSN K..."""
+"""Render synthesized shapes (evaluation seeds) with their parts' pieces:
+show.py CAT PSN OUT.png K..."""
 import sys, numpy as np, torch
 sys.path.insert(0, '.')
 import bpy
 from weights_tools.evaluate import open_session
 from weights_tools.dataset import load_dataset
 from diverse_parts.render import render_contact_sheet
-cat, psn, ks = sys.argv[1], sys.argv[2], [int(a) for a in sys.argv[3:]]
+cat, psn, out, ks = sys.argv[1], sys.argv[2], sys.argv[3], [int(a) for a in sys.argv[4:]]
 s = open_session(cat, f'diverse_parts/weights/{cat}')
 ds = load_dataset(f'data/{cat}')
 shapes, names = [], []
@@ -14,4 +15,4 @@ for k in ks:
     leaf = s.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1, seed=k, model=psn)[0]
     shapes.append([(p.verts, p.faces, p.label) for p in leaf.parts])
     names.append(f"{k}: " + ",".join(f"{p.label[:2]}{int(p.scores['detached_pieces'])}" for p in leaf.parts[1:]))
-render_contact_sheet(shapes, "/tmp/s21/show.png", cols=4, tile=300, names=names)
+render_contact_sheet(shapes, out, cols=4, tile=300, names=names)
