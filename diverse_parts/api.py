@@ -77,12 +77,13 @@ def shape_seed(seed: int, k: int) -> int:
 
 
 def synthesize_shape(sess: Session, k: int, model: str = "cimle", iterations: int | None = None,
-                     seed: int = 0, resolution: int = 64) -> SynthesizedShape:
-    """Shape k of a seeded batch: one initial part, then ``iterations`` automated rounds."""
+                     seed: int = 0, resolution: int = 64, retries: int = 2) -> SynthesizedShape:
+    """Shape k of a seeded batch: one initial part, then ``iterations`` automated rounds;
+    grown again up to ``retries`` times while a part is left off the rest."""
     check_model(sess, model)
     its = typical_parts(sess) - 1 if iterations is None else int(iterations)
     return sess.synthesize(iterations=its, branching=1, seed=shape_seed(seed, k), model=model,
-                           resolution=resolution)[0]
+                           resolution=resolution, retries=retries)[0]
 
 
 # ---- shape collections ---------------------------------------------------------------------
@@ -138,22 +139,26 @@ def _parent_collection(collection: bpy.types.Collection | str | None) -> bpy.typ
 def generate_shapes(category: str, model: str = "cimle", count: int = 1,
                     iterations: int | None = None, seed: int = 0,
                     collection: bpy.types.Collection | str | None = None,
-                    resolution: int = 64) -> list[bpy.types.Collection]:
+                    resolution: int = 64, retries: int = 2) -> list[bpy.types.Collection]:
     """Automated iterative synthesis (``Session.synthesize``): ``count`` shapes, each a new
     collection ``<category>_<k>`` (k = 0..count-1) inside ``collection`` (default: the
     scene's), with one mesh object per part named ``<collection>_<label>`` and coloured by label.
 
     ``iterations``: rounds after the initial part (default: the category's typical part count
     minus one). Shape k depends only on (seed, k). Shapes are laid out along +X, 1.5 apart.
+    ``retries``: a shape left with a part off the rest (legs hanging under the seat) is grown
+    again from a seed derived from its own, up to this many times (0: never).
     """
     if not isinstance(count, int) or count < 1:
         raise DiversePartsError(f"count must be a positive integer, got {count!r}")
+    if not isinstance(retries, int) or retries < 0:
+        raise DiversePartsError(f"retries must be a non-negative integer, got {retries!r}")
     sess = session(category)
     check_model(sess, model)
     parent = _parent_collection(collection)
     out = []
     for k in range(count):
-        shape = synthesize_shape(sess, k, model, iterations, seed, resolution)
+        shape = synthesize_shape(sess, k, model, iterations, seed, resolution, retries)
         out.append(shape_collection(
             f"{category}_{k:04d}", [(p.verts, p.faces, p.label) for p in shape.parts],
             parent, category, layout_offset(k), seed=seed, model=model))

@@ -133,6 +133,9 @@ def _generate_parser() -> argparse.ArgumentParser:
                    help="rounds after the first part (default: typical part count - 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resolution", type=int, default=64, choices=(64, 128))
+    p.add_argument("--retries", type=int, default=2,
+                   help="grow a shape again, up to this many times, while a part is left off "
+                        "the rest (default 2; 0: never)")
     p.add_argument("--shard", default=None, help="I/N: only shapes k with k %% N == I")
     p.add_argument("--out", required=True, type=Path)
     return p
@@ -204,6 +207,8 @@ def generate(argv: list[str]) -> int:
         raise CLIError(f"--count must be at least 1, got {args.count}", EXIT_USAGE)
     if args.iterations is not None and args.iterations < 0:
         raise CLIError(f"--iterations must be >= 0, got {args.iterations}", EXIT_USAGE)
+    if args.retries < 0:
+        raise CLIError(f"--retries must be >= 0, got {args.retries}", EXIT_USAGE)
     import bpy
 
     from . import api
@@ -219,13 +224,14 @@ def generate(argv: list[str]) -> int:
     for k in progress(todo, f"{args.category} shapes"):
         name = f"{args.category}_{k:04d}"
         params = {"category": args.category, "model": args.model, "seed": args.seed,
-                  "k": k, "iterations": iterations, "resolution": args.resolution}
+                  "k": k, "iterations": iterations, "resolution": args.resolution,
+                  "retries": args.retries}
         done = shape_record(out, name, params) is not None
         if done:
             parts, skipped = load_parts(out, name), skipped + 1
         else:
             shape = api.synthesize_shape(sess, k, args.model, iterations, args.seed,
-                                         args.resolution)
+                                         args.resolution, args.retries)
             parts = [(p.verts, p.faces, p.label) for p in shape.parts]
         coll = api.shape_collection(name, parts, scene.collection, args.category,
                                     seed=args.seed, model=args.model, index=k)

@@ -181,6 +181,8 @@ def test_bad_inputs_fail_clearly_and_leave_nothing(runs, tmp_path, capsys):
         ["generate", "--category", "sofa", "--out", str(out)], capsys)
     assert "unknown suggestion model 'nope'" in _fails(
         ["generate", "--category", "chair", "--model", "nope", "--out", str(out)], capsys)
+    assert "--retries must be >= 0" in _fails(
+        ["generate", "--category", "chair", "--retries", "-1", "--out", str(out)], capsys)
     assert not out.exists()
     blocker = tmp_path / "a_file"
     blocker.write_text("")
@@ -202,6 +204,8 @@ def test_bad_inputs_fail_clearly_and_leave_nothing(runs, tmp_path, capsys):
         api.generate_shapes("sofa")
     with pytest.raises(api.AssemblyError, match="unknown suggestion model"):
         api.generate_shapes("chair", model="nope")
+    with pytest.raises(api.DiversePartsError, match="retries must be"):
+        api.generate_shapes("chair", retries=-1)
 
 
 def test_typical_parts_is_the_bundles_most_common_part_count():

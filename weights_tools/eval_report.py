@@ -216,9 +216,10 @@ def render_section(category: str, r: dict) -> str:
                   "after the contact snap, is more than one voxel (64^3) from the assembly or "
                   "has a piece (26-connected) touching nothing. Failed: the synthesis stopped "
                   "(no usable suggestion in a round); those shapes are not in the table. "
-                  "Regrown: shapes whose first growth left a part off and that synthesis grew "
-                  "again from the same initial part with other round seeds (at most twice; "
-                  "the first whole growth is kept, else the one with fewest parts off).", "",
+                  "Regrown: shapes whose first growth left a part off (or failed), kept from a "
+                  "later growth from a seed derived from their own (another initial part and "
+                  "rounds; at most two more; the first whole growth is kept, else the first "
+                  "growth).", "",
                   "| method | failed | regrown | shapes with a part off | parts off, by label |",
                   "|---|---|---|---|---|"]
             for k, v in off.items():

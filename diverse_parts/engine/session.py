@@ -236,8 +236,9 @@ class Session:
         With ``branching`` 1, a shape that ends with a part off the rest
         (``SynthesizedShape.parts_off``), or whose growth fails, is grown again from a seed
         derived from ``seed`` (another initial part, label plan and rounds), up to
-        ``retries`` times: the first whole one is kept, else the one with the fewest parts off
-        (the earliest on a tie); if every growth fails, the first error is raised.
+        ``retries`` times: the first whole one is kept, else the first that grew (a regrowth
+        stops at its first part off, so it costs only the rounds up to it); if every growth
+        fails, the first error is raised.
         Some initial parts leave a PSN no attached candidate at all (every legs latent for a
         high, wide seat decodes to broken legs under it), so neither re-ranking within the
         round nor other picks in the rounds from that part mend them."""
@@ -245,27 +246,30 @@ class Session:
             raise AssemblyError("iterations must be >= 0 and branching >= 1")
         if retries < 0:
             raise AssemblyError("retries must be >= 0")
-        best, first_error = None, None
+        first, first_error = None, None
         for attempt in range(retries + 1 if branching == 1 else 1):
             try:
+                # Once a whole shape is all a regrowth can add, it stops at its first part off.
                 got = self._grow(iterations, branching, seed, model, start_label, resolution,
-                                 attempt)
+                                 attempt, give_up=first is not None)
             except AssemblyError as exc:  # a growth that fails loses nothing: try the next
                 first_error = first_error or exc
                 continue
-            if best is None or len(got[0].parts_off()) < len(best[0].parts_off()):
-                best = got
-            if not best[0].parts_off():
-                break
-        if best is None:
+            if got is None:
+                continue
+            if not got[0].parts_off():
+                return got
+            first = first or got
+        if first is None:
             raise first_error
-        return best
+        return first
 
     def _grow(self, iterations: int, branching: int, seed: int, model: str,
-              start_label: str | None, resolution: int, attempt: int
-              ) -> list[SynthesizedShape]:
+              start_label: str | None, resolution: int, attempt: int, give_up: bool = False
+              ) -> list[SynthesizedShape] | None:
         """``synthesize``'s growth; ``attempt`` > 0 grows from a seed derived from ``seed``
-        (attempt 0 is the seed itself, so shapes that grow whole do not change)."""
+        (attempt 0 is the seed itself, so shapes that grow whole do not change). ``give_up``:
+        None as soon as an added part is off the rest."""
         if attempt:
             seed = int(np.random.SeedSequence([seed, 7, attempt]).generate_state(1)[0])
         start = self.initial_parts(1, seed, start_label or self.labels[0],
@@ -302,4 +306,6 @@ class Session:
                 for b, sug in enumerate(new):
                     grown.append(SynthesizedShape(leaf.parts + [sug], leaf.path + (b,), attempt))
             leaves = grown
+            if give_up and any(leaf.parts_off() for leaf in leaves):
+                return None
         return leaves
