@@ -333,7 +333,8 @@ def test_cli_on_three_shapes(tmp_path):
                  "--json", str(out), "--n", "3", "--psn", "cimle", "--psn", "cgan",
                  "--sections", "diversity,synthesis,placement,models",
                  "--retrieval-pairs-per-shape", "2", "--baseline-seconds", "5", "--workers", "2",
-                 "--train-baselines", "--baseline-dir", str(tmp_path / "baselines")])
+                 "--train-baselines", "--baseline-dir", str(tmp_path / "baselines"),
+                 "--synthesis-retries", "1"])
     assert rc == 0
     r = json.loads(out.read_text())
     assert r["category"] == "chair"
@@ -354,9 +355,11 @@ def test_cli_on_three_shapes(tmp_path):
         assert sum(row["parts_off"]["by_label"].values()) >= row["parts_off"]["shapes"]
         assert 0 <= row["parts_off"]["regrown"] <= row["parts_off"]["of"]
     row = r["details"]["synthesis"]["cimle"]
+    report = R.render_section("chair", r["details"])
     assert (f"| cimle | {row['failed']} | {row['parts_off']['regrown']} | "
-            f"{row['parts_off']['shapes']} / {row['parts_off']['of']} |"
-            ) in R.render_section("chair", r["details"])
+            f"{row['parts_off']['shapes']} / {row['parts_off']['of']} |") in report
+    assert r["details"]["rules"]["synthesis_retries"] == 1
+    assert "`--synthesis-retries 1`" in report and "--synthesis-retries 1" in r["details"]["command"]
     mm = r["details"]["models"]
     assert 0 < mm["placed_iou"] <= mm["placed_iou_ceiling"] + 0.05 and mm["pcn_iou"] > 0.3
     # placed IoU is of the decoder's part (what a suggestion's mesh is); the voxel one beside it
@@ -378,7 +381,7 @@ def test_cli_on_three_shapes(tmp_path):
                  "--json", str(out1), "--n", "3", "--psn", "cimle", "--workers", "1",
                  "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
                  "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines"),
-                 "--synthesis-seeds", "2", "--merge-into", str(out)])
+                 "--synthesis-seeds", "2", "--merge-into", str(out), "--synthesis-retries", "1"])
     assert rc == 0
     r1 = json.loads(out1.read_text())
     # merged into the full run's JSON: cIMLE's spread and the training set's draws join it,

@@ -52,6 +52,25 @@ def test_identity_placement_is_exact():
     assert torch.equal(theta, torch.eye(3, 4)[None])
 
 
+@pytest.mark.parametrize("b,res", [(1, 32), (7, 64), (25, 64), (3, 17)])
+def test_placement_grid_is_affine_grid_bit_for_bit(b, res):
+    """The broadcast grid must give exactly what affine_grid gives (the shipped rounds'
+    results do not move), and the same gradients in s and t (training places through it)."""
+    import torch.nn.functional as F
+
+    g = torch.Generator().manual_seed(b * res)
+    s = (torch.rand(b, generator=g) * 0.9 + 0.05).requires_grad_()
+    t = (torch.rand(b, 3, generator=g) - 0.5).requires_grad_()
+    ours = frames.placement_grid(frames.placement_theta(s, t), res)
+    ref = F.affine_grid(frames.placement_theta(s, t), [b, 1, res, res, res], align_corners=False)
+    assert torch.equal(ours, ref)
+    w = torch.rand(ref.shape, generator=g)
+    ds, dt = torch.autograd.grad((ours * w).sum(), (s, t))
+    rs, rt = torch.autograd.grad((ref * w).sum(), (s, t))
+    for ours_g, ref_g in ((ds, rs), (dt, rt)):  # sums over res^3 terms in another order
+        assert torch.allclose(ours_g, ref_g, rtol=1e-3, atol=1e-4 * float(ref_g.abs().max()))
+
+
 def test_placed_box_matches_analytic():
     res = 64
     lo, hi = np.array([-0.5, -0.3, -0.2]), np.array([0.5, 0.3, 0.4])

@@ -211,15 +211,19 @@ def render_section(category: str, r: dict) -> str:
                      f"{_f(v.get('novelty_mean_nn_e3'), '.3f')} | {_f(v.get('copy_pct'), '.0f')}"
                      f" | {' / '.join(map(str, p)) + tag if p else '-'} |")
         off = {k: v for k, v in syn.items() if "parts_off" in v}
+        retries = int(rules.get("synthesis_retries", 0))
         if off:  # what COV cannot see: a shape whose legs hang under the seat still covers one
             L += ["", "Parts off the rest in the table's synthesized shapes: an added part that, "
                   "after the contact snap, is more than one voxel (64^3) from the assembly or "
                   "has a piece (26-connected) touching nothing. Failed: the synthesis stopped "
                   "(no usable suggestion in a round); those shapes are not in the table. "
-                  "Regrown: shapes whose first growth left a part off (or failed), kept from a "
-                  "later growth from a seed derived from their own (another initial part and "
-                  "rounds; at most two more; the first whole growth is kept, else the first "
-                  "growth).", "",
+                  + (f"Regrown (`--synthesis-retries {retries}`, as the add-on's generate "
+                     "does): shapes whose first growth left a part off (or failed), kept from a "
+                     "later growth from a seed derived from their own (another initial part and "
+                     f"rounds; at most {retries} more; the first whole growth is kept, else the "
+                     "first growth)." if retries else
+                     "Every shape grown once, as in the paper (the add-on's generate grows a "
+                     "shape with a part off again: `--synthesis-retries 2`)."), "",
                   "| method | failed | regrown | shapes with a part off | parts off, by label |",
                   "|---|---|---|---|---|"]
             for k, v in off.items():

@@ -351,16 +351,19 @@ class Synthesized(NamedTuple):
 
 
 def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
-                 ranks: Sequence[int] | None = None, offset: int = 0
+                 ranks: Sequence[int] | None = None, offset: int = 0, retries: int = 0
                  ) -> list[Synthesized | None]:
     """Synthesized shapes (None where synthesis failed); the k-th has the k-th test shape's
-    part count and seed k + ``offset`` (``ranks``, default 0..)."""
+    part count and seed k + ``offset`` (``ranks``, default 0..). ``retries``: the add-on's
+    regrowth of a shape left with a part off (``Session.synthesize``); 0, the default, is the
+    paper's loop, each shape grown once."""
     out: list[Synthesized | None] = []
     for k, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
         k = int(k) + int(offset)
         n_parts = len(ds.parts_of_shape(int(sh)))
         try:
-            leaf = session.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn)[0]
+            leaf = session.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn,
+                                      retries=retries)[0]
         except AssemblyError:
             out.append(None)
             continue
@@ -691,10 +694,10 @@ def _worker_rounds(psn: str, ranks: list[int], shapes: list[int], bank: PartBank
     return out, time.perf_counter() - t0
 
 
-def _worker_synth(psn: str, ranks: list[int], shapes: list[int], offset: int = 0
-                  ) -> tuple[list[Synthesized | None], float]:
+def _worker_synth(psn: str, ranks: list[int], shapes: list[int], offset: int = 0,
+                  retries: int = 0) -> tuple[list[Synthesized | None], float]:
     w, t0 = _WORKER, time.perf_counter()
-    out = synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks, offset)
+    out = synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks, offset, retries)
     return out, time.perf_counter() - t0
 
 
@@ -752,10 +755,12 @@ class Workers:
     def rounds(self, psn: str, shapes: np.ndarray, bank: PartBank) -> Pending:
         return self._submit(_worker_rounds, psn_rounds, psn, shapes, bank)
 
-    def synth(self, psn: str, shapes: np.ndarray, offset: int = 0) -> Pending:
+    def synth(self, psn: str, shapes: np.ndarray, offset: int = 0, retries: int = 0
+              ) -> Pending:
         return self._submit(_worker_synth,
-                            lambda se, ds, sh, p, off: synth_shapes(se, ds, sh, p, offset=off),
-                            psn, shapes, offset)
+                            lambda se, ds, sh, p, off, rt: synth_shapes(se, ds, sh, p, offset=off,
+                                                                        retries=rt),
+                            psn, shapes, offset, retries)
 
     def close(self) -> None:
         if self.pool is not None:
@@ -813,7 +818,8 @@ def run(args) -> dict:
                     "trained_on_hash": session.manifest.get("dataset_hash"),
                     "command": command_line(args)}
     result["rules"] = {"max_overlap": MAX_OVERLAP, "box_tolerance": BOX_TOLERANCE,
-                       "misplaced_translation": MISPLACED_T, "misplaced_scale": MISPLACED_S}
+                       "misplaced_translation": MISPLACED_T, "misplaced_scale": MISPLACED_S,
+                       "synthesis_retries": int(getattr(args, "synthesis_retries", 0))}
     st = RunState(args, ds, session, psns, ds.test_shapes[:n], result, {})
     sections = set(args.sections.split(","))
     if "synthesis" in sections:
@@ -831,7 +837,8 @@ def run(args) -> dict:
         try:
             # Every PSN job is queued first, syntheses before rounds: this process scores the
             # syntheses (and plays the baselines) while the workers go on with the rounds.
-            syn_jobs = {psn: [st.workers.synth(psn, st.shapes, SEED_STRIDE * j)
+            syn_jobs = {psn: [st.workers.synth(psn, st.shapes, SEED_STRIDE * j,
+                                               args.synthesis_retries)
                               for j in range(args.synthesis_seeds)]
                         for psn in psns} if "synthesis" in sections else {}
             div_jobs = {}
@@ -1007,6 +1014,8 @@ def command_line(args) -> str:
         parts.append(f"--sections {args.sections}")
     if getattr(args, "synthesis_seeds", 1) > 1:
         parts.append(f"--synthesis-seeds {args.synthesis_seeds}")
+    if getattr(args, "synthesis_retries", 0):
+        parts.append(f"--synthesis-retries {args.synthesis_retries}")
     if getattr(args, "merge_into", None):
         parts.append(f"--merge-into {args.merge_into}")
     if args.train_baselines:
@@ -1050,6 +1059,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    help="play each PSN's synthesis K times, round seeds offset by "
                    f"{SEED_STRIDE} each time, and report each figure's mean and spread (the "
                    "main table stays the first run's)")
+    p.add_argument("--synthesis-retries", type=int, default=0, metavar="R",
+                   help="grow a synthesized shape again, up to R times, while a part is left "
+                   "off the rest, as the add-on's generate does (default 0: the paper's loop, "
+                   "every shape grown once, which the tables report)")
     p.add_argument("--merge-into", metavar="FULL.json",
                    help="with --synthesis-seeds: merge this run's seed spreads (and the training "
                    "set's draws) into a full evaluation's JSON, rewrite it, and with --report "
@@ -1062,6 +1075,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 def main(argv: list[str]) -> int:
     args = parse(argv)
+    if args.synthesis_retries < 0:
+        print(f"evaluate: --synthesis-retries must be >= 0, got {args.synthesis_retries}",
+              file=sys.stderr)
+        return 2
     if args.merge_into and (args.synthesis_seeds < 2 or not Path(args.merge_into).is_file()):
         print("evaluate: --merge-into needs --synthesis-seeds K > 1 and an existing full "
               f"evaluation JSON ({args.merge_into})", file=sys.stderr)

@@ -43,11 +43,26 @@ def place_volume(part_vol: Tensor, s: Tensor, t: Tensor, out_res: int | None = N
     Differentiable in the volume and in ``s [B]``, ``t [B, 3]`` (trilinear resampling; outside the
     part box the volume is zero).
     """
-    b, c = part_vol.shape[:2]
     res = out_res if out_res is not None else part_vol.shape[-1]
     theta = placement_theta(s.to(part_vol.dtype), t.to(part_vol.dtype))
-    grid = F.affine_grid(theta, [b, c, res, res, res], align_corners=False)
+    grid = placement_grid(theta, res)
     return F.grid_sample(part_vol, grid, mode=mode, padding_mode="zeros", align_corners=False)
+
+
+def placement_grid(theta: Tensor, res: int) -> Tensor:
+    """``F.affine_grid(theta, [B, C, res, res, res], align_corners=False)``, bit for bit, for
+    the diagonal ``theta`` of ``placement_theta``: each output axis depends on one input axis,
+    so the product runs on ``res`` rows per axis and is broadcast, instead of on res^3 rows
+    (affine_grid took half of a synthesis round's time at 64^3)."""
+    b = theta.shape[0]
+    lin = torch.linspace(-1, 1, res, dtype=theta.dtype, device=theta.device) * (res - 1) / res
+    base = torch.ones(b, res, 4, dtype=theta.dtype, device=theta.device)
+    base[..., :3] = lin[None, :, None]
+    axes = base.bmm(theta.transpose(1, 2))  # [B, res, 3]: column c is output axis c at lin
+    shape = (b, res, res, res)
+    return torch.stack([axes[:, None, None, :, 0].expand(shape),
+                        axes[:, None, :, None, 1].expand(shape),
+                        axes[:, :, None, None, 2].expand(shape)], dim=-1)
 
 
 def sample_volume(vol: Tensor, points: Tensor) -> Tensor:

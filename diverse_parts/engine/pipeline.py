@@ -492,7 +492,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     asm_vol = prepare_volume(cond.grid)  # the assembly at 32^3, for placing and scoring
     asm32 = asm_vol[0, 0].numpy() >= 0.5
     wanted_ids = None if wanted is None else [models.labels.index(lb) for lb in wanted]
-    batches, usable = [], 0
+    batches, fines, usable = [], [], 0  # fines: each batch placed at 64^3, placed once
     for _ in range(1 + (EXTRA_LABEL_BATCHES if wanted is not None else 0)):
         z = sample_candidates(models, model, cond.y, m, gen)                          # 4
         lap("sample", 0.2)
@@ -501,7 +501,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         if wanted is None:
             break
         _, lb, _, sb, tb, _, vb = batches[-1]
-        decoded = (placed_fine(vb, sb, tb) >= filters.occupancy).reshape(len(lb), -1).any(1)
+        fines.append(placed_fine(vb, sb, tb))
+        decoded = (fines[-1] >= filters.occupancy).reshape(len(lb), -1).any(1)
         usable += int((np.isin(lb, wanted_ids) & decoded & ~misordered(
             [models.labels[int(i)] for i in lb], tb[:, 2].numpy(), cond.present_heights,
             models.label_above)).sum())
@@ -534,8 +535,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         d = np.linalg.norm(z.numpy()[:, None] - ex[None], axis=2).min(1) / np.sqrt(z.shape[1])
         near = d < filters.min_latent_distance
         allowed = ~near if allowed is None else (allowed & ~near)
-    scores = candidate_scores(models, cond, filters, labels, t, placed, asm32,
-                              fine=placed_fine(vox, s, t))
+    fine = np.concatenate(fines) if fines else placed_fine(vox, s, t)
+    scores = candidate_scores(models, cond, filters, labels, t, placed, asm32, fine=fine)
     names = [models.labels[int(lb)] for lb in labels]
     # Rank every candidate (filter-passing ones first, most diverse first); mesh down the
     # ranking until n meshes exist: the implicit decoder can find a part empty that the
