@@ -13,9 +13,11 @@ ds = load_dataset(f'data/{cat}')
 parts, off, shapes_off = Counter(), Counter(), 0
 for k, sh in enumerate(ds.test_shapes[:n]):
     n_parts = len(ds.parts_of_shape(int(sh)))
-    leaf = s.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn)[0]
+    leaf = s.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn,
+                    retries=0)[0]  # grown once, as the evaluation's tables do
     parts.update(p.label for p in leaf.parts[1:])
-    off.update(leaf.parts_off())
-    shapes_off += bool(leaf.parts_off())
+    labels_off = leaf.parts_off()
+    off.update(labels_off)
+    shapes_off += bool(labels_off)
 print(json.dumps({"category": cat, "psn": psn, "shapes": n, "shapes_with_a_part_off": shapes_off,
                   "off": dict(off), "parts": dict(parts)}))

@@ -11,7 +11,8 @@ ds = load_dataset(f'data/{cat}')
 bad = []
 for k, sh in enumerate(ds.test_shapes[:n]):
     try:
-        s.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1, seed=k, model=psn)
+        s.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1, seed=k, model=psn,
+                    retries=0)  # grown once, as the evaluation's tables do
     except AssemblyError as e:
         bad.append(k); print(k, e, flush=True)
 print(cat, psn, "failed", bad)

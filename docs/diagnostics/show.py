@@ -12,7 +12,8 @@ ds = load_dataset(f'data/{cat}')
 shapes, names = [], []
 for k in ks:
     sh = ds.test_shapes[k]
-    leaf = s.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1, seed=k, model=psn)[0]
+    leaf = s.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1, seed=k, model=psn,
+                    retries=0)[0]  # grown once, as the evaluation's tables do
     shapes.append([(p.verts, p.faces, p.label) for p in leaf.parts])
     names.append(f"{k}: " + ",".join(f"{p.label[:2]}{int(p.scores['detached_pieces'])}" for p in leaf.parts[1:]))
 render_contact_sheet(shapes, out, cols=4, tile=300, names=names)
