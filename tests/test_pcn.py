@@ -71,6 +71,22 @@ def test_placement_grid_is_affine_grid_bit_for_bit(b, res):
         assert torch.allclose(ours_g, ref_g, rtol=1e-3, atol=1e-4 * float(ref_g.abs().max()))
 
 
+@pytest.mark.parametrize("b,r,res", [(6, 32, 64), (5, 16, 33), (4, 32, 32)])
+def test_boxed_placement_is_place_volume_bit_for_bit(b, r, res):
+    """Rounds place candidates only inside their boxes: every voxel must equal the full
+    resampling, for boxes inside the grid, crossing its border, tiny, and off it."""
+    g = torch.Generator().manual_seed(b * res)
+    vol = torch.rand(b, 1, r, r, r, generator=g)
+    s = torch.rand(b, generator=g) * 0.95 + 0.02
+    t = (torch.rand(b, 3, generator=g) - 0.5) * 1.2
+    s[0], t[0] = 0.01, torch.tensor([0.1, -0.2, 0.3])  # smaller than a voxel
+    t[1] = torch.tensor([2.0, 0.0, 0.0])                 # off the grid: all zero
+    full = frames.place_volume(vol, s, t, res)
+    boxed = frames.place_volume_boxed(vol, s, t, res)
+    assert torch.equal(boxed, full)
+    assert not boxed[1].any() and boxed[2:].any()
+
+
 def test_placed_box_matches_analytic():
     res = 64
     lo, hi = np.array([-0.5, -0.3, -0.2]), np.array([0.5, 0.3, 0.4])

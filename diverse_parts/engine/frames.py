@@ -55,14 +55,54 @@ def placement_grid(theta: Tensor, res: int) -> Tensor:
     so the product runs on ``res`` rows per axis and is broadcast, instead of on res^3 rows
     (affine_grid took half of a synthesis round's time at 64^3)."""
     b = theta.shape[0]
-    lin = torch.linspace(-1, 1, res, dtype=theta.dtype, device=theta.device) * (res - 1) / res
-    base = torch.ones(b, res, 4, dtype=theta.dtype, device=theta.device)
-    base[..., :3] = lin[None, :, None]
-    axes = base.bmm(theta.transpose(1, 2))  # [B, res, 3]: column c is output axis c at lin
+    axes = placement_axes(theta, res)
     shape = (b, res, res, res)
     return torch.stack([axes[:, None, None, :, 0].expand(shape),
                         axes[:, None, :, None, 1].expand(shape),
                         axes[:, :, None, None, 2].expand(shape)], dim=-1)
+
+
+def placement_axes(theta: Tensor, res: int) -> Tensor:
+    """``[B, res, 3]``: column c holds the input coordinate that output index i along grid
+    axis c (grid_sample's order: z, y, x) samples, for the diagonal ``theta``."""
+    b = theta.shape[0]
+    lin = torch.linspace(-1, 1, res, dtype=theta.dtype, device=theta.device) * (res - 1) / res
+    base = torch.ones(b, res, 4, dtype=theta.dtype, device=theta.device)
+    base[..., :3] = lin[None, :, None]
+    return base.bmm(theta.transpose(1, 2))
+
+
+@torch.no_grad()
+def place_volume_boxed(part_vol: Tensor, s: Tensor, t: Tensor, out_res: int) -> Tensor:
+    """``place_volume`` (trilinear) bit for bit, for inference: each part is resampled only
+    inside its placed box, one voxel wider, and the rest is left zero, which is what the zero
+    padding gives there. A tail or an engine fills a few percent of the 64^3 shape grid, and
+    resampling all of it for every candidate was a fifth of a synthesis round."""
+    b, c, r = part_vol.shape[0], part_vol.shape[1], part_vol.shape[-1]
+    theta = placement_theta(s.to(part_vol.dtype), t.to(part_vol.dtype))
+    axes = placement_axes(theta, out_res)
+    # Output samples at |coordinate| >= 1 + 1/r weigh only padding voxels; two voxels of
+    # margin keep float rounding near that edge on the computed side.
+    inside = axes.abs() < 1.0 + 2.0 / r
+    out = part_vol.new_zeros(b, c, out_res, out_res, out_res)
+    for i in range(b):
+        span = []
+        for k in range(3):
+            idx = torch.nonzero(inside[i, :, k])[:, 0]
+            if len(idx) == 0:
+                break
+            span.append((int(idx[0]), int(idx[-1]) + 1))
+        else:
+            (z0, z1), (y0, y1), (x0, x1) = span
+            shape = (1, x1 - x0, y1 - y0, z1 - z0)
+            a = axes[i]
+            g = torch.stack([a[None, None, None, z0:z1, 0].expand(shape),
+                             a[None, None, y0:y1, None, 1].expand(shape),
+                             a[None, x0:x1, None, None, 2].expand(shape)], dim=-1)
+            out[i:i + 1, :, x0:x1, y0:y1, z0:z1] = F.grid_sample(
+                part_vol[i:i + 1], g, mode="bilinear", padding_mode="zeros",
+                align_corners=False)
+    return out
 
 
 def sample_volume(vol: Tensor, points: Tensor) -> Tensor:

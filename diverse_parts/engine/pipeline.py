@@ -220,7 +220,7 @@ def name_and_place(models: Models, z: torch.Tensor, y: torch.Tensor,
         if models.placement_sampler is not None and generator is not None:
             r = models.placement_sampler.sample(torch.cat([hidden, yy], 1), generator)
             s, t = apply_residual(s, t, r)
-    placed = frames.place_volume(vol, s, t)
+    placed = frames.place_volume_boxed(vol, s, t, vol.shape[-1])
     return probs.argmax(1).numpy(), probs.max(1).values.numpy(), s, t, placed, vol
 
 
@@ -250,8 +250,8 @@ class RefinedPlacements:
         """[k, 4] bool for candidates ``cand``: touches, overlap within its limit, inside the
         box (+1 voxel), on the right side of the assembly's parts (``order``: (candidates,
         heights) -> misordered)."""
-        sc = placement_scores(frames.place_volume(vox, s, t)[:, 0].numpy(), self.asm32,
-                              self.filters)
+        placed = frames.place_volume_boxed(vox, s, t, vox.shape[-1])[:, 0].numpy()
+        sc = placement_scores(placed, self.asm32, self.filters)
         occ = vox[:, 0].numpy() >= self.filters.occupancy
         res = occ.shape[-1]
         inside = np.ones(len(occ), dtype=bool)
@@ -455,7 +455,7 @@ def candidate_scores(models: Models, cond: Condition, filters: FilterConfig, lab
 
 def placed_fine(vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> np.ndarray:
     """Voxel reconstructions ``[m,1,32,32,32]`` placed at (s, t) on the 64^3 shape grid."""
-    return frames.place_volume(vox, s, t, out_res=GRID)[:, 0].numpy()
+    return frames.place_volume_boxed(vox, s, t, GRID)[:, 0].numpy()
 
 
 def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
