@@ -32,8 +32,23 @@ def test_placement_prior_draws_placements_at_their_real_spread():
     assert ss.log().std() == pytest.approx(0.1, rel=0.1)
     # and it follows the code: higher z0, higher part
     assert torch.corrcoef(torch.stack([zs[:, 0], ts[:, 2]]))[0, 1] > 0.2
-    # every drawn box stays inside the shape box
-    assert ((ts.abs() + ss[:, None] / 2) <= 0.5 + 1e-6).all()
+
+
+def test_placement_prior_keeps_heights_a_cube_clamp_would_lift():
+    """A long, flat part (an airplane's body: s 0.94, centre 0.04 under the middle) sits at
+    heights outside the cube of side s, which only its decoded extent rules on: the prior
+    draws them as fitted (clamping that cube lifted 73 % of the shipped airplane bodies)."""
+    z, lab, _, _ = toy(2000)
+    g = torch.Generator().manual_seed(5)
+    s = torch.exp(np.log(0.94) + 0.01 * torch.randn(2000, generator=g))
+    t = torch.stack([torch.zeros(2000), -0.02 + 0.01 * torch.randn(2000, generator=g),
+                     -0.04 + 0.01 * torch.randn(2000, generator=g)], 1)
+    prior = LatentPrior(PriorConfig(latent_dim=6, num_labels=1, placement=True)).fit(
+        z, lab, s, t)
+    _, _, (ss, ts) = prior.sample_placed(4000, torch.Generator().manual_seed(1))
+    assert ts[:, 2].mean() == pytest.approx(-0.04, abs=0.002)
+    assert ts[:, 2].std() == pytest.approx(0.01, rel=0.1)
+    assert (ts[:, 2].abs() > 0.5 - ss / 2).float().mean() > 0.5  # outside the cube, as fitted
 
 
 def test_code_only_prior_samples_as_before_and_has_no_placement():
@@ -75,6 +90,37 @@ def test_initial_parts_sit_where_the_placement_prior_puts_them(tmp_path):
     for p in parts:
         assert p.scale == pytest.approx(0.45, rel=0.02)
         assert p.translation[2] == pytest.approx(0.21, abs=0.01)
+
+
+def test_into_shape_box_moves_a_part_the_least_that_puts_it_inside():
+    from diverse_parts.engine.pipeline import into_shape_box
+
+    flat = np.array([[-0.5, -0.1, -0.05], [0.5, 0.1, 0.05]])  # a part frame's vertices
+    # scale 0.5: x spans 0.5 (fits anywhere within 0.25 of the centre), z spans 0.05
+    assert np.allclose(into_shape_box(flat, 0.5, [0.0, 0.3, -0.49]), [0.0, 0.3, -0.475])
+    assert np.allclose(into_shape_box(flat, 0.5, [0.4, -0.2, 0.1]), [0.25, -0.2, 0.1])
+    assert np.array_equal(into_shape_box(flat, 0.5, [0.1, 0.2, 0.3]), [0.1, 0.2, 0.3])
+    wide = flat * np.array([3.0, 1.0, 1.0])  # wider than the box in x: centred there
+    assert np.allclose(into_shape_box(wide, 0.5, [0.3, 0.0, 0.0]), [0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("category", ["airplane", "chair", "guitar"])
+def test_initial_parts_lie_in_the_shape_box_at_their_drawn_heights(category):
+    """Shipped bundles: every initial part's mesh lies inside the shape box, and it is moved
+    only as far as that takes (the translation the prior drew, else the nearest inside)."""
+    from diverse_parts.engine.pipeline import into_shape_box
+    from diverse_parts.engine.session import Session
+
+    se = Session(category)
+    lab = se.labels[0]
+    _, _, (s, t) = se.prior.sample_placed(6, torch.Generator().manual_seed(2),
+                                          se.labels.index(lab))
+    parts = se.initial_parts(6, seed=2, label=lab)
+    for p, si, ti in zip(parts, s, t):
+        assert p.scale == pytest.approx(float(si))
+        assert p.verts.min() >= -0.5 - 1e-9 and p.verts.max() <= 0.5 + 1e-9
+        q = (p.verts - p.translation) / p.scale  # the part's own frame
+        assert np.allclose(p.translation, into_shape_box(q, p.scale, ti.double().numpy()))
 
 
 def two_families(n=2000, d=6, seed=0):
@@ -157,7 +203,8 @@ def test_prior_stage_fits_the_mixture_on_a_run(tmp_path):
     for lab in present:
         z, labels, (s, t) = prior.sample_placed(32, torch.Generator().manual_seed(lab), lab)
         assert labels.eq(lab).all() and ((z >= 0) & (z <= 1)).all()
-        assert ((t.abs() + s[:, None] / 2) <= 0.5 + 1e-6).all()
+        # the box is the initial part's to keep (Session.initial_parts); centres stay inside
+        assert ((s >= 0.02) & (s <= 1)).all() and (t.abs() < 0.5).all()
     # the default, one Gaussian: the tempered draw the chair and airplane bundles use
     one = train_prior(tmp_path / "run", ds)
     assert one["prior_temperature"] == 0.8

@@ -342,6 +342,18 @@ def to_world(verts_part: np.ndarray, s: float, t: np.ndarray, frame: Frame) -> n
     return frame.to_world(verts_part * s + t)
 
 
+def into_shape_box(verts_part: np.ndarray, s: float, t: np.ndarray) -> np.ndarray:
+    """The translation nearest ``t`` that puts a part (vertices in its own frame) placed at
+    (s, t) inside the shape box [-0.5, 0.5]^3, as every training part is; on an axis where
+    the part is wider than the box, it is centred."""
+    t = np.asarray(t, dtype=np.float64)
+    if len(verts_part) == 0:
+        return t
+    lo = -0.5 - s * verts_part.min(0)
+    hi = 0.5 - s * verts_part.max(0)
+    return np.where(lo <= hi, np.clip(t, lo, hi), 0.5 * (lo + hi))
+
+
 # ---- the round ------------------------------------------------------------------------------
 
 def validate_n(n: int) -> None:

@@ -214,6 +214,8 @@ class Session:
             progress(i / n, "decode_mesh")
             verts, faces = pipeline.mesh_latent(self.models, z[i], resolution, vol[i:i + 1])
             si, ti = float(s[i]), t[i].double().numpy()
+            if placed is not None:  # a drawn placement can put the part past the shape box
+                ti = pipeline.into_shape_box(verts, si, ti)
             out.append(Suggestion(pipeline.to_world(verts, si, ti, frame), faces,
                                   self.labels[int(labels[i])], 1.0, z[i].numpy().copy(), si, ti))
         return out

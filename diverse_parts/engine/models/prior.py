@@ -120,10 +120,12 @@ class LatentPrior(nn.Module):
         if not c.placement:
             return z, labels, None
         s = x[:, c.latent_dim].exp().clamp(0.02, 1.0)
-        # keep the part's box inside the shape box, as every training placement is
-        half = (0.5 - 0.5 * s)[:, None]
-        t = torch.maximum(torch.minimum(x[:, c.latent_dim + 1:], half), -half)
-        return z, labels, (s, t)
+        # t is left as drawn: what keeps a part inside the shape box is its own extent, which
+        # only the decoded part shows (Session.initial_parts moves it in then). Clamping the
+        # cube of side s instead lifted 73 % of the airplane bodies, long and flat, by 0.014 on
+        # average (their real heights sit outside that cube), and the wings and tails the PSNs
+        # grow on a lifted body lean to one family.
+        return z, labels, (s, x[:, c.latent_dim + 1:])
 
 
 def _kmeans(x: torch.Tensor, k: int, seed: int, iters: int = 50
