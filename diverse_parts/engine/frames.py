@@ -54,12 +54,16 @@ def placement_grid(theta: Tensor, res: int) -> Tensor:
     the diagonal ``theta`` of ``placement_theta``: each output axis depends on one input axis,
     so the product runs on ``res`` rows per axis and is broadcast, instead of on res^3 rows
     (affine_grid took half of a synthesis round's time at 64^3)."""
-    b = theta.shape[0]
     axes = placement_axes(theta, res)
-    shape = (b, res, res, res)
-    return torch.stack([axes[:, None, None, :, 0].expand(shape),
-                        axes[:, None, :, None, 1].expand(shape),
-                        axes[:, :, None, None, 2].expand(shape)], dim=-1)
+    return _axes_grid(axes[..., 0], axes[..., 1], axes[..., 2])
+
+
+def _axes_grid(gz: Tensor, gy: Tensor, gx: Tensor) -> Tensor:
+    """grid_sample's grid ``[B, X, Y, Z, 3]`` from per-axis coordinates ``[B, Z]``, ``[B, Y]``,
+    ``[B, X]`` (the volume is (X, Y, Z); grid_sample's last grid axis indexes Z)."""
+    shape = (gz.shape[0], gx.shape[1], gy.shape[1], gz.shape[1])
+    return torch.stack([gz[:, None, None, :].expand(shape), gy[:, None, :, None].expand(shape),
+                        gx[:, :, None, None].expand(shape)], dim=-1)
 
 
 def placement_axes(theta: Tensor, res: int) -> Tensor:
@@ -94,11 +98,8 @@ def place_volume_boxed(part_vol: Tensor, s: Tensor, t: Tensor, out_res: int) -> 
             span.append((int(idx[0]), int(idx[-1]) + 1))
         else:
             (z0, z1), (y0, y1), (x0, x1) = span
-            shape = (1, x1 - x0, y1 - y0, z1 - z0)
-            a = axes[i]
-            g = torch.stack([a[None, None, None, z0:z1, 0].expand(shape),
-                             a[None, None, y0:y1, None, 1].expand(shape),
-                             a[None, x0:x1, None, None, 2].expand(shape)], dim=-1)
+            a = axes[i:i + 1]
+            g = _axes_grid(a[:, z0:z1, 0], a[:, y0:y1, 1], a[:, x0:x1, 2])
             out[i:i + 1, :, x0:x1, y0:y1, z0:z1] = F.grid_sample(
                 part_vol[i:i + 1], g, mode="bilinear", padding_mode="zeros",
                 align_corners=False)
