@@ -396,6 +396,11 @@ def test_cli_on_three_shapes(tmp_path):
         assert merged[key] == r[key]
     assert merged["details"]["models"] == r["details"]["models"]
     assert "training_set, 200 draws" in R.render_section("chair", merged["details"])
+    # the pool draws: random 3-subsets of both seed sets' shapes, merged with the spread
+    pool = merged["details"]["synthesis"]["cimle"]["seeds"]["pool_draws"]
+    assert pool["pool"] == 6 and pool["n"] == 3 and pool["draws"] == E.REFERENCE_DRAWS
+    assert pool["cov_pct"]["p5"] <= pool["cov_pct"]["mean"] <= pool["cov_pct"]["p95"]
+    assert "cimle, 200 pool draws" in R.render_section("chair", merged["details"])
     assert r["details"]["workers"] > 1 and r1["details"]["workers"] == 1
     for key in ("diversity", "counts", "synthesis"):
         assert r1[key]["cimle"] == r[key]["cimle"]

@@ -84,6 +84,10 @@ def check_targets(r: dict) -> list[str]:
         beside = "" if not spread else (
             f"; mean over {len(spread['values'])} seed sets {spread['mean']:.1f} +- "
             f"{spread['sd']:.1f} %, the verdict's figure")
+        pd_ = b.get("seeds", {}).get("pool_draws")
+        if pd_:
+            beside += (f"; its {pd_['n']}-shape pool draws {pd_['cov_pct']['mean']:.1f} +- "
+                       f"{pd_['cov_pct']['sd']:.1f} %")
         dr = syn.get("training_set", {}).get("draws")
         if dr:  # what real shapes score, so a miss can be read against the data's own spread
             beside += (f"; the training set's own {dr['n']}-shape draws "
@@ -128,6 +132,13 @@ def run_time(t: dict, workers: int | None = None) -> str:
 
 
 SPREAD_FORMATS = (("cov_pct", ".1f"), ("mmd_e3", ".3f"), ("jsd_e2", ".3f"), ("nna_pct", ".1f"))
+
+
+def _draws_row(name: str, dr: dict) -> str:
+    """A table row of ``reference_draws``' figures (no 1-NNA: no within-set matrix)."""
+    cells = _mean_sd_cells(dr, SPREAD_FORMATS[:3])
+    return (f"| {name} | {' | '.join(cells)} | - | "
+            f"5-95 %: {dr['cov_pct']['p5']:.0f}-{dr['cov_pct']['p95']:.0f} |")
 
 
 def _mean_sd_cells(spread: dict, formats) -> list[str]:
@@ -247,11 +258,13 @@ def render_section(category: str, r: dict) -> str:
                 cells = _mean_sd_cells(v, SPREAD_FORMATS)
                 vals = ", ".join(f"{x:.0f}" for x in v["cov_pct"]["values"])
                 L.append(f"| {k} | {' | '.join(cells)} | {vals} |")
+            for k, v in spread.items():
+                if "pool_draws" in v:
+                    L.append(_draws_row(f"{k}, {v['pool_draws']['draws']} pool draws",
+                                        v["pool_draws"]))
             dr = syn.get("training_set", {}).get("draws")
             if dr:
-                cells = _mean_sd_cells(dr, SPREAD_FORMATS[:3])  # no 1-NNA: no within-set matrix
-                L.append(f"| training_set, {dr['draws']} draws | {' | '.join(cells)} | - | "
-                         f"5-95 %: {dr['cov_pct']['p5']:.0f}-{dr['cov_pct']['p95']:.0f} |")
+                L.append(_draws_row(f"training_set, {dr['draws']} draws", dr))
                 L += ["", f"The last row is the yardstick for the spread: {dr['draws']} random "
                       f"sets of {dr['n']} of the {dr['pool']} training shapes (real shapes from "
                       "the data's own distribution, none in the test set), scored against the "
@@ -259,6 +272,12 @@ def render_section(category: str, r: dict) -> str:
                       "the data would score"
                       + (f"; {100 * dr['share_cov_at_target']:.0f} % of its draws reach COV >= "
                          f"{dr['target_cov']:.0f} %." if "share_cov_at_target" in dr else ".")]
+            pooled = [v["pool_draws"] for v in spread.values() if "pool_draws" in v]
+            if pooled:
+                L += ["", f"A pool-draws row scores {pooled[0]['draws']} random sets of "
+                      f"{pooled[0]['n']} of the method's {pooled[0]['pool']} shapes over all "
+                      "its seed sets, drawn as the training set's are, so the two rows compare "
+                      "like for like."]
         ae = syn.get("imnet_baseline", {}).get("training")
         if ae:
             latent = ("then an IM-NET-style latent GAN (WGAN-GP; MLP generator and critic) "

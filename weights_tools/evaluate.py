@@ -455,11 +455,13 @@ REFERENCE_DRAWS = 200  # random subsets of the training shapes scored as a "perf
 def reference_draws(pool: np.ndarray, ref: np.ndarray, n: int, draws: int = REFERENCE_DRAWS,
                     seed: int = 0, target_cov: float | None = None) -> dict:
     """COV, MMD and JSD of ``draws`` random ``n``-subsets (without replacement) of ``pool``
-    (point sets drawn from the data's own distribution: the training shapes) against ``ref``.
+    (point sets from one distribution) against ``ref``.
 
-    The training-set row of the table is one such draw. Its spread is what a sampler as good as
-    the data scores from one set of 100 shapes to the next, so it calibrates COV targets (COV
-    counts distinct nearest references, so it sits well under 100 % even for real shapes)."""
+    Drawn from the training shapes, the training-set row of the table is one such draw, and the
+    spread is what a sampler as good as the data scores from one set of 100 shapes to the next,
+    so it calibrates COV targets (COV counts distinct nearest references, so it sits well under
+    100 % even for real shapes). Drawn from a method's syntheses over several seed sets, it is
+    that method's figure read the same way."""
     d = M.chamfer_matrix(pool, ref, workers=KD_WORKERS)
     cell = [M.occupancy_counts([x]) for x in pool]
     ref_counts = M.occupancy_counts(ref)
@@ -939,11 +941,18 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
                          "parts_off": parts_off(sets)}
         st.lap(f"synthesis_{psn}_scoring", t0)
         if more:
-            runs = [psn_rows[psn]]
+            runs, pool = [psn_rows[psn]], [gen]
             for job in more:
-                runs.append(score_synthesis(stack_synthesized(job.result())[0], ctx))
+                pool.append(stack_synthesized(job.result())[0])
+                runs.append(score_synthesis(pool[-1], ctx))
             st.timings[f"workers_synthesis_{psn}_seeds"] = sum(j.seconds for j in more)
             psn_rows[psn]["seeds"] = seed_spread(runs)
+            t0 = time.perf_counter()
+            # Random n-subsets of all the seed sets' shapes, drawn as the training set's are:
+            # the method's expected figure, with a spread that compares like for like.
+            psn_rows[psn]["seeds"]["pool_draws"] = reference_draws(
+                np.concatenate(pool), ctx.test, n, target_cov=TARGET_COV)
+            st.lap(f"synthesis_{psn}_pool_draws", t0)
     # the PSNs first, as the tables list them
     return {**psn_rows, **syn}
 
