@@ -12,6 +12,7 @@ COMMANDS = {
     "evaluate": "weights_tools.evaluate",
     "figures": "weights_tools.figures",
     "decoder-read": "weights_tools.decoder_read",
+    "reroll-check": "weights_tools.reroll_check",
 }
 
 

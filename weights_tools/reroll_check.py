@@ -1,0 +1,156 @@
+"""What one PSN's part costs a whole shape: reroll one label on real shapes and score them.
+
+``python -m weights_tools reroll-check --category airplane --weights diverse_parts/weights/airplane
+--data data/airplane --psn cddpm --json out/reroll_airplane.json``
+
+For every training shape and every label, the shape's part of that label is replaced by one
+suggestion of the PSN given the shape's other, real parts (the add-on's "reroll one part", as a
+technical artist runs it over many files). Each label's set of shapes (the rerolled ones, and the
+shapes without that label as they are) is scored against the test shapes the way the evaluation
+scores the training set: 200 random 100-shape draws (``evaluate.reference_draws``), beside the
+same draws of the real shapes. A label whose reroll costs COV or MMD is where synthesis loses
+what the data has: the decoder and the placement are shared by every label, the PSN's samples
+are not. It also reports how widely the chosen suggestions' codes spread about their mean,
+against the real parts' codes of the same shapes (a PSN that collapses towards typical parts
+spreads less).
+
+Shapes are meshed and sampled as the evaluation's synthesis (``shape_points``, 2048 points,
+seeded by the shape's rank), and each round is seeded by the shape's rank too, so a run is
+reproducible.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from diverse_parts.engine import pipeline
+from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
+
+from .dataset import load_dataset
+from .evaluate import open_session, reference_draws, shape_points, test_points
+
+TARGET_COV = 55.0  # issue 8's COV target, for the share of draws reaching it
+N_ITEMS = 100      # test shapes, and shapes per draw, as the evaluation's synthesis
+
+
+def code_spread(codes: np.ndarray) -> float:
+    """Root mean squared distance of codes to their mean (0 for fewer than two)."""
+    if len(codes) < 2:
+        return 0.0
+    c = codes - codes.mean(0)
+    return float(np.sqrt((c ** 2).sum(1).mean()))
+
+
+def reroll_label(session, ds, shapes: np.ndarray, label: str, psn: str,
+                 progress: bool = True) -> tuple[list[np.ndarray], dict]:
+    """Point sets of ``shapes`` with their ``label`` part rerolled (shapes without it, or with
+    nothing else to condition on, as they are), and counts plus the codes' spread."""
+    pts, real_z, new_z = [], [], []
+    rerolled = failed = 0
+    for rank, sh in enumerate(tqdm(shapes, desc=f"reroll {label}", disable=not progress)):
+        parts = list(ds.parts_of_shape(int(sh)))
+        names = [ds.label_name(p) for p in parts]
+        meshes = [ds.part_mesh(p) for p in parts]
+        if label in names and len(parts) > 1:
+            i = names.index(label)
+            rest = [j for j in range(len(parts)) if j != i]
+            asm = Assembly([PartMesh(*meshes[j], label=names[j]) for j in rest],
+                           frame=Frame((0.0, 0.0, 0.0), 1.0))
+            try:
+                sug = session.suggest(asm, n=1, model=psn, seed=rank, label=label).suggestions[0]
+            except AssemblyError:
+                failed += 1  # the real part stays: a failed round changes nothing
+            else:
+                meshes = [meshes[j] for j in rest] + [(sug.verts, sug.faces)]
+                rerolled += 1
+                new_z.append(sug.latent)
+                with torch.no_grad():
+                    real_z.append(pipeline.encode(session.models,
+                                                  ds.part_grids(np.array([parts[i]])))[0].numpy())
+        pts.append(shape_points(meshes, seed=rank))
+    info = {"rerolled": rerolled, "failed": failed,
+            "code_spread": {"real": code_spread(np.asarray(real_z)),
+                            "suggested": code_spread(np.asarray(new_z))}}
+    return pts, info
+
+
+def real_points(ds, shapes: np.ndarray) -> list[np.ndarray]:
+    """The shapes' real parts, meshed and sampled as ``reroll_label`` samples them."""
+    return [shape_points([ds.part_mesh(p) for p in ds.parts_of_shape(int(sh))], seed=rank)
+            for rank, sh in enumerate(shapes)]
+
+
+def run(args: argparse.Namespace) -> dict:
+    t0 = time.perf_counter()
+    torch.set_num_threads(max(1, args.threads))
+    ds = load_dataset(args.data)
+    session = open_session(args.category, args.weights)
+    labels = args.label or list(session.models.labels)
+    shapes = np.asarray(ds.train_shapes)[: args.shapes or None]
+    ref = test_points(ds, np.asarray(ds.test_shapes)[: args.n])
+    out: dict = {"category": args.category, "psn": args.psn, "shapes": int(len(shapes)),
+                 "test_shapes": int(len(ref)), "draw_size": int(min(args.draw, len(shapes))),
+                 "dataset_hash": ds.meta.get("hash"), "rows": {}}
+    out["rows"]["real"] = {"draws": reference_draws(np.stack(real_points(ds, shapes)), ref,
+                                                    args.draw, target_cov=TARGET_COV)}
+    for label in labels:
+        pts, info = reroll_label(session, ds, shapes, label, args.psn, progress=not args.quiet)
+        info["draws"] = reference_draws(np.stack(pts), ref, args.draw, target_cov=TARGET_COV)
+        out["rows"][label] = info
+    out["seconds"] = time.perf_counter() - t0
+    out["command"] = "python -m weights_tools reroll-check " + " ".join(args.argv)
+    return out
+
+
+def table(result: dict) -> str:
+    """Markdown: one row per rerolled label under the real shapes' row."""
+    lines = ["| shapes | rerolled | failed | COV % | MMD x10^3 | JSD x10^2 | draws at COV >= 55 "
+             "| code spread, suggested / real |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, row in result["rows"].items():
+        d = row["draws"]
+        cell = " | ".join(f"{d[k]['mean']:.{p}f} +- {d[k]['sd']:.{p}f}"
+                          for k, p in (("cov_pct", 1), ("mmd_e3", 3), ("jsd_e2", 3)))
+        if name == "real":
+            lines.append(f"| real | - | - | {cell} | {100 * d['share_cov_at_target']:.0f} % | - |")
+        else:
+            sp = row["code_spread"]
+            lines.append(f"| {name} rerolled | {row['rerolled']} | {row['failed']} | {cell} | "
+                         f"{100 * d['share_cov_at_target']:.0f} % | "
+                         f"{sp['suggested']:.2f} / {sp['real']:.2f} |")
+    return "\n".join(lines)
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m weights_tools reroll-check", description=__doc__.split("\n\n")[0])
+    p.add_argument("--category", required=True)
+    p.add_argument("--weights", required=True, help="bundle folder (or a folder holding it)")
+    p.add_argument("--data", required=True, help="dataset directory (weights_tools.dataset)")
+    p.add_argument("--psn", default="cddpm")
+    p.add_argument("--label", action="append", help="a label to reroll (repeatable; default all)")
+    p.add_argument("--shapes", type=int, default=0, help="first N training shapes (default all)")
+    p.add_argument("--n", type=int, default=N_ITEMS, help="test shapes scored against")
+    p.add_argument("--draw", type=int, default=N_ITEMS, help="shapes per random draw")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", help="write the result here")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = p.parse_args(argv)
+    args.argv = list(argv)
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(list(sys.argv[1:] if argv is None else argv))
+    result = run(args)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    print(table(result))
+    return 0
