@@ -7,11 +7,12 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
+from weights_tools import evaluate as E
 from weights_tools import metrics as M
 from weights_tools import reroll_check as RC
 from weights_tools.dataset import load_dataset, preprocess
-from weights_tools import evaluate as E
 
 ROOT = Path(__file__).resolve().parents[1]
 WEIGHTS = ROOT / "diverse_parts" / "weights" / "chair"
@@ -61,3 +62,6 @@ def test_reroll_check_rerolls_one_label_and_scores_like_the_training_draws(tmp_p
     if info["rerolled"] >= 2:
         assert info["code_spread"]["real"] > 0 and info["code_spread"]["suggested"] > 0
     assert "| back rerolled |" in RC.table(r) and "| real |" in RC.table(r)
+    with pytest.raises(SystemExit, match="unknown label"):
+        RC.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
+                 "--label", "wheels", "--shapes", "1", "--quiet"])

@@ -93,6 +93,10 @@ def run(args: argparse.Namespace) -> dict:
     ds = load_dataset(args.data)
     session = open_session(args.category, args.weights)
     labels = args.label or list(session.models.labels)
+    unknown = [lb for lb in labels if lb not in session.models.labels]
+    if unknown:  # else every shape would silently keep its real part
+        raise SystemExit(f"unknown label(s) {', '.join(unknown)}; {args.category} has "
+                         f"{', '.join(session.models.labels)}")
     shapes = np.asarray(ds.train_shapes)[: args.shapes or None]
     ref = test_points(ds, np.asarray(ds.test_shapes)[: args.n])
     out: dict = {"category": args.category, "psn": args.psn, "shapes": int(len(shapes)),
