@@ -194,3 +194,23 @@ def test_train_psn_pipeline_and_resume(tmp_path):
     assert not redo["cimle"].get("skipped")
     assert again["classifier"]["skipped"] and not redo["classifier"].get("skipped")
     assert redo["cimle"]["codes_sha256"] != res["cimle"]["codes_sha256"]
+    # the same codes under another config (a changed default, a --psn-config) train again too
+    more = {**cfgs, "cimle": dict(cfgs["cimle"], samples=7)}
+    moved = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=other, configs=more)
+    assert not moved["cimle"].get("skipped")
+    saved = json.loads((tmp_path / "weights" / "psn_cimle.json").read_text())["config"]
+    assert saved["samples"] == 7
+    kept = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=other, configs=more)
+    assert kept["cimle"]["skipped"]
+
+
+def test_psn_config_flag_parses_and_refuses_bad_fields():
+    from weights_tools.train import parse_psn_configs
+
+    assert parse_psn_configs(["cimle.samples=16", "cddpm.lr=2e-4", "cimle.noise_dim=8"]) == {
+        "cimle": {"samples": 16, "noise_dim": 8}, "cddpm": {"lr": 2e-4}}
+    assert parse_psn_configs([]) == {}
+    for bad in ("cimle.samples", "samples=16", "gan.samples=16", "cimle.smaples=16"):
+        with pytest.raises(SystemExit) as e:
+            parse_psn_configs([bad])
+        assert "--psn-config" in str(e.value)

@@ -180,8 +180,10 @@ def _other_dataset(path: str, ds):
 def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,
                epochs_scale: float, data_path: str = "", warm_start: float | None = None,
                sampler_data: str | None = None, prior_components: int | None = None,
-               prior_temperature: float | None = None) -> dict:
-    """Run ``stages`` in order on a loaded dataset; returns {stage: metrics}."""
+               prior_temperature: float | None = None,
+               psn_configs: dict[str, dict] | None = None) -> dict:
+    """Run ``stages`` in order on a loaded dataset; returns {stage: metrics}.
+    ``psn_configs`` overrides PSN config fields per kind (``parse_psn_configs``)."""
     from weights_tools import train_pcn
 
     out.mkdir(parents=True, exist_ok=True)
@@ -231,7 +233,8 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
                 from weights_tools.train_psn import train_psn
             except ModuleNotFoundError as e:
                 raise SystemExit(f"psn stage unavailable: {e}") from None
-            results[stage] = train_psn(out, ds, psn_kinds, device, seed, epochs_scale)
+            results[stage] = train_psn(out, ds, psn_kinds, device, seed, epochs_scale,
+                                       configs=psn_configs)
             # Flat numbers for the manifest's "metrics"; per-PSN sampling metrics under psn_<kind>.
             flat = {k: v for k, v in results[stage].items() if not isinstance(v, dict)}
             flat.update({f"psn_{k}": v for k, v in results[stage].items()
@@ -249,6 +252,33 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
         _record_timing(out, stage, time.time() - t0, add=add_time)
         print(f"[{stage}] done in {time.time() - t0:.1f} s: {results[stage]}")
     return results
+
+
+def parse_psn_configs(items: list[str]) -> dict[str, dict]:
+    """``["cimle.samples=16", "cddpm.lr=2e-4"]`` -> ``{"cimle": {"samples": 16}, "cddpm": {"lr":
+    0.0002}}``, each value read as JSON (a number, true/false) or else kept as text; a kind or
+    field the PSNs lack is an error, before anything trains."""
+    from diverse_parts.engine.models.psn import KINDS, make_config
+
+    out: dict[str, dict] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        kind, dot, field = key.partition(".")
+        if not (eq and dot and field):
+            raise SystemExit(f"--psn-config {item!r}: expected KIND.FIELD=VALUE, e.g. cimle.samples=16")
+        if kind not in KINDS:
+            raise SystemExit(f"--psn-config {item!r}: unknown PSN kind {kind!r}; known: {', '.join(KINDS)}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        out.setdefault(kind, {})[field] = value
+    for kind, fields in out.items():
+        try:
+            make_config(kind, **fields)
+        except TypeError as e:
+            raise SystemExit(f"--psn-config: {e}") from None
+    return out
 
 
 def main(argv: list[str]) -> int:
@@ -277,7 +307,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--prior-temperature", type=float, default=None, metavar="T",
                     help="prior stage: scale of the code's noise when drawing (default 1.0 for "
                          "a mixture, 0.8 for one Gaussian)")
+    ap.add_argument("--psn-config", action="append", default=[], metavar="KIND.FIELD=VALUE",
+                    help="psn stage: override a PSN config field (repeatable), e.g. "
+                         "cimle.samples=32; a saved PSN with another config is trained again")
     a = ap.parse_args(argv)
+    psn_configs = parse_psn_configs(a.psn_config)
     torch.set_num_threads(a.threads)
     if a.device == "cuda" and not torch.cuda.is_available():
         print("CUDA requested but not available")
@@ -292,5 +326,6 @@ def main(argv: list[str]) -> int:
     stages = list(STAGES) if a.stage == "all" else [a.stage]
     run_stages(Path(a.out), ds, stages, [k for k in a.psn.split(",") if k], a.device, a.seed,
                a.epochs_scale, a.data, warm_start=a.warm_start, sampler_data=a.sampler_data,
-               prior_components=a.prior_components, prior_temperature=a.prior_temperature)
+               prior_components=a.prior_components, prior_temperature=a.prior_temperature,
+               psn_configs=psn_configs)
     return 0

@@ -229,18 +229,26 @@ def _sha256(*tensors: torch.Tensor) -> str:
     return hashlib.sha256(b"".join(t.cpu().numpy().tobytes() for t in tensors)).hexdigest()
 
 
-def _kept(wdir: Path, name: str, codes_sha: str) -> dict | None:
+def _kept(wdir: Path, name: str, codes_sha: str, config: dict | None = None) -> dict | None:
     """The record of a saved ``name`` that learned from the codes hashed ``codes_sha`` (marked
-    skipped), else None. Why: an unpacked bundle's models, or a run's whose dataset was
-    regenerated (moved placements change every assembly code), would otherwise be kept
-    without a word."""
+    skipped), and, when ``config`` is given, with that very config; else None. Why: an unpacked
+    bundle's models, a run's whose dataset was regenerated (moved placements change every
+    assembly code), or one saved under another config (a changed default, a ``--psn-config``)
+    would otherwise be kept without a word."""
     if not ((wdir / f"{name}.json").is_file() and (wdir / f"{name}.safetensors").is_file()):
         return None
-    extra = json.loads((wdir / f"{name}.json").read_text()).get("extra", {})
-    if extra.get("codes_sha256") == codes_sha:
-        return {**extra, "skipped": True}
-    print(f"[psn] {name}: saved from other training codes; training it again")
-    return None
+    rec = json.loads((wdir / f"{name}.json").read_text())
+    extra = rec.get("extra", {})
+    if extra.get("codes_sha256") != codes_sha:
+        print(f"[psn] {name}: saved from other training codes; training it again")
+        return None
+    # fields the saved file lacks were added later, with their old behaviour as the default
+    saved = rec.get("config", {})
+    changed = sorted(k for k in saved if config is not None and k in config and saved[k] != config[k])
+    if changed:
+        print(f"[psn] {name}: saved with another config ({', '.join(changed)}); training it again")
+        return None
+    return {**extra, "skipped": True}
 
 
 def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", seed: int = 0,
@@ -276,11 +284,11 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
     codes_sha = _sha256(y_tr, z_tr)
     for i, kind in enumerate(kinds):
         name = f"psn_{kind}"
-        kept = None if overwrite else _kept(wdir, name, codes_sha)
+        cfg = make_config(kind, **(configs or {}).get(kind, {}))
+        kept = None if overwrite else _kept(wdir, name, codes_sha, cfg.to_dict())
         if kept is not None:
             results[kind] = kept
             continue
-        cfg = make_config(kind, **(configs or {}).get(kind, {}))
         model = make_psn(kind, cfg).to(dev)
         # fixed step budget: fewer epochs over a larger pair set (see PSNConfig.ref_pairs)
         epochs = max(1, round(cfg.epochs * epochs_scale * min(1.0, cfg.ref_pairs / max(1, y_tr.shape[0]))))
