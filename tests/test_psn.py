@@ -214,3 +214,38 @@ def test_psn_config_flag_parses_and_refuses_bad_fields():
         with pytest.raises(SystemExit) as e:
             parse_psn_configs([bad])
         assert "--psn-config" in str(e.value)
+
+
+def test_cddpm_guidance_widens_towards_the_unconditioned_spread(tmp_path):
+    """Trained with the condition dropped at random, guidance 0 samples the parts of every
+    assembly (wide), guidance 1 those of the given one (narrow, on target); untrained for it,
+    guidance is refused rather than silently ignored."""
+    d = 8  # small latents: the toy trains in seconds
+    y = torch.rand(512, d, generator=torch.Generator().manual_seed(0))
+    z = 0.1 + 0.8 * y  # the part follows from its assembly; over all assemblies it spreads wide
+    small = dict(SMALL["cddpm"], hidden=128, latent_dim=d, cond_dim=d)
+    m = make_psn("cddpm", make_config("cddpm", **small, cond_dropout=0.3))
+    m.set_condition_stats(y)
+    fit(m, y, z, 60, 64, 2e-3, seed=0)
+    y0, z0 = y[:8], z[:8]
+
+    def spread_and_error(w):
+        s = m.sample(y0, 16, torch.Generator().manual_seed(0), guidance=w)
+        spread = float((s - s.mean(1, keepdim=True)).norm(dim=-1).mean())
+        return spread, float((s.mean(1) - z0).norm(dim=-1).mean())
+
+    (s1, e1), (s0, e0) = spread_and_error(1.0), spread_and_error(0.0)
+    (sh, eh) = spread_and_error(0.5)
+    assert s1 < sh < s0 and s0 > 2 * s1, (s1, sh, s0)
+    assert e1 < 0.5 * e0, (e1, e0)
+    # the null condition is saved with the weights and the guidance with the config
+    m.config.guidance = 0.5
+    weights.save_module(tmp_path, "psn_cddpm", m, m.config)
+    back = weights.load_module(tmp_path, "psn_cddpm")
+    assert back.config.guidance == 0.5 and torch.allclose(back.null_y, m.null_y, atol=1e-3)
+    again = back.sample(y0, 16, torch.Generator().manual_seed(0))
+    assert abs(float((again - again.mean(1, keepdim=True)).norm(dim=-1).mean()) - sh) < 0.05 * sh
+    plain = make_psn("cddpm", make_config("cddpm", **small))
+    with pytest.raises(ValueError, match="cond_dropout"):
+        plain.sample(y0, 2, guidance=0.5)
+    assert plain.sample(y0, 2).shape == (8, 2, d)  # guidance 1, the default, needs nothing

@@ -8,6 +8,10 @@
   is what ``sample`` uses.
 - Sampling: deterministic DDIM (eta = 0) over ``sample_steps`` evenly spaced steps, batched over
   all B * n suggestions; the only randomness is the initial noise, drawn from ``generator``.
+- Classifier-free guidance, optional: trained with ``cond_dropout`` > 0, the denoiser also learns
+  the part distribution without its assembly (a learned null condition), and sampling blends the
+  two predictions by ``guidance``: 1 is the plain conditional model, below 1 widens suggestions
+  towards the unconditioned spread, above 1 narrows them onto the condition.
 """
 from __future__ import annotations
 
@@ -30,7 +34,8 @@ class CDDPMConfig(PSNConfig):
     timesteps: int = 1000
     sample_steps: int = 40
     ema_decay: float = 0.999
-    cond_dropout: float = 0.0  # >0 would enable classifier-free guidance; unused by default
+    cond_dropout: float = 0.0  # > 0: also learn the unconditioned model (classifier-free guidance)
+    guidance: float = 1.0      # sampling weight w: v_null + w (v_cond - v_null); needs cond_dropout
     lr: float = 5e-4
     epochs: int = 600
     batch_size: int = 256
@@ -106,9 +111,14 @@ class CDDPM(PSNBase):
         # recomputed, not saved: weights are stored as fp16, which would round alpha_bar near 0/1
         self.register_buffer("alpha_bar", cosine_alpha_bar(config.timesteps), persistent=False)
         self.register_buffer("ema_steps", torch.zeros((), dtype=torch.long))
+        # a learned "no assembly" condition: zero is the mean assembly, not an absent one;
+        # only models trained with dropout have it, so older weights load unchanged
+        if config.cond_dropout > 0:
+            self.null_y = nn.Parameter(torch.zeros(config.cond_dim))
 
     def trainable_parameters(self):
-        return self.denoiser.parameters()
+        extra = [self.null_y] if hasattr(self, "null_y") else []
+        return [*self.denoiser.parameters(), *extra]
 
     @torch.no_grad()
     def update_ema(self) -> None:
@@ -131,25 +141,40 @@ class CDDPM(PSNBase):
         v = a * eps - s * x0
         yn = self.norm_y(y)
         if c.cond_dropout > 0 and self.training:
-            keep = (torch.rand(b, 1, generator=generator, device=y.device) >= c.cond_dropout).float()
-            yn = yn * keep
+            keep = torch.rand(b, 1, generator=generator, device=y.device) >= c.cond_dropout
+            yn = torch.where(keep, yn, self.null_y.expand_as(yn))
         mse = ((self.denoiser(xt, t, yn) - v) ** 2).mean()
         return {"loss": mse}
 
     @torch.no_grad()
     def sample(self, y: torch.Tensor, n: int, generator: torch.Generator | None = None,
-               steps: int | None = None, use_ema: bool = True) -> torch.Tensor:
+               steps: int | None = None, use_ema: bool = True,
+               guidance: float | None = None) -> torch.Tensor:
         c = self.config
         net = self.ema if use_ema else self.denoiser
         b = y.shape[0]
         yn = self.norm_y(y).repeat_interleave(n, 0)  # all B * n suggestions in one batch
+        w = c.guidance if guidance is None else guidance
+        if w != 1.0 and not hasattr(self, "null_y"):
+            raise ValueError("guidance needs a cDDPM trained with cond_dropout > 0")
+        guided = w != 1.0
+
+        def predict(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            if not guided:
+                return net(x, t, yn)
+            # conditioned and null predictions in one batch
+            both = net(torch.cat([x, x]), torch.cat([t, t]),
+                       torch.cat([yn, self.null_y.expand_as(yn)]))
+            v_c, v_u = both.chunk(2)
+            return v_u + w * (v_c - v_u)
+
         x = torch.randn(b * n, c.latent_dim, generator=generator, device=y.device)
         steps = steps or c.sample_steps
         ts = torch.linspace(c.timesteps, 0, steps + 1, device=y.device).round().long()
         for i in range(steps):
             t, t_next = ts[i], ts[i + 1]
             ab, ab_next = self.alpha_bar[t], self.alpha_bar[t_next]
-            v = net(x, t.expand(b * n), yn)
+            v = predict(x, t.expand(b * n))
             x0 = (ab.sqrt() * x - (1 - ab).sqrt() * v).clamp(-1, 1)
             eps = ((1 - ab).sqrt() * x + ab.sqrt() * v)
             if t_next == 0:
