@@ -18,7 +18,10 @@ from .psn import PSNBase, PSNConfig, mlp
 class CIMLEConfig(PSNConfig):
     hidden: int = 384  # h samples per pair make each step h x a plain MLP step: keep it narrower
     noise_dim: int = 32
-    samples: int = 4   # h: samples per training pair (paper: 4)
+    # h: samples per training pair. The paper's 4 collapses the codes (airplane wings' variance
+    # ratio 0.22 against the real codes); 16 measured better in all three categories
+    # (docs/RESULTS.md, sessions 26-27), at 4x the training steps' cost
+    samples: int = 16
     lr: float = 3e-4
     epochs: int = 200
 
