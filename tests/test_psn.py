@@ -210,7 +210,8 @@ def test_psn_config_flag_parses_and_refuses_bad_fields():
     assert parse_psn_configs(["cimle.samples=16", "cddpm.lr=2e-4", "cimle.noise_dim=8"]) == {
         "cimle": {"samples": 16, "noise_dim": 8}, "cddpm": {"lr": 2e-4}}
     assert parse_psn_configs([]) == {}
-    for bad in ("cimle.samples", "samples=16", "gan.samples=16", "cimle.smaples=16"):
+    for bad in ("cimle.samples", "samples=16", "gan.samples=16", "cimle.smaples=16",
+                "cddpm.guidance=0.5"):  # guidance without cond_dropout: nothing to guide with
         with pytest.raises(SystemExit) as e:
             parse_psn_configs([bad])
         assert "--psn-config" in str(e.value)

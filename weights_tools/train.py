@@ -276,7 +276,7 @@ def parse_psn_configs(items: list[str]) -> dict[str, dict]:
     for kind, fields in out.items():
         try:
             make_config(kind, **fields)
-        except TypeError as e:
+        except (TypeError, ValueError) as e:
             raise SystemExit(f"--psn-config: {e}") from None
     return out
 

@@ -244,7 +244,7 @@ def _kept(wdir: Path, name: str, codes_sha: str, config: dict | None = None) -> 
         return None
     # fields the saved file lacks were added later, with their old behaviour as the default
     saved = rec.get("config", {})
-    changed = sorted(k for k in saved if config is not None and k in config and saved[k] != config[k])
+    changed = sorted(k for k in saved if k in (config or {}) and saved[k] != config[k])
     if changed:
         print(f"[psn] {name}: saved with another config ({', '.join(changed)}); training it again")
         return None

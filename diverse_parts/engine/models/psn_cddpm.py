@@ -40,6 +40,11 @@ class CDDPMConfig(PSNConfig):
     epochs: int = 600
     batch_size: int = 256
 
+    def __post_init__(self) -> None:
+        # refused here, before any training, rather than when the first suggestion is drawn
+        if self.guidance != 1.0 and self.cond_dropout <= 0:
+            raise ValueError("cDDPM guidance other than 1 needs cond_dropout > 0 in training")
+
 
 def cosine_alpha_bar(timesteps: int, s: float = 0.008) -> torch.Tensor:
     """alpha_bar(t) for t = 0..T (Nichol & Dhariwal), index t = step t; clipped away from 0."""
