@@ -35,10 +35,10 @@ def test_reroll_check_rerolls_one_label_and_scores_like_the_training_draws(tmp_p
     out = tmp_path / "reroll.json"
     rc = RC.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                   "--psn", "cimle", "--label", "back", "--shapes", "3", "--n", "2",
-                  "--draw", "3", "--json", str(out), "--quiet"])
+                  "--draw", "3", "--decoded", "--json", str(out), "--quiet"])
     assert rc == 0
     r = json.loads(out.read_text())
-    assert set(r["rows"]) == {"real", "back"} and r["shapes"] == 3 and r["test_shapes"] == 2
+    assert set(r["rows"]) == {"real", "decoded", "back"} and r["shapes"] == 3 and r["test_shapes"] == 2
 
     ds = load_dataset(data)
     shapes = np.asarray(ds.train_shapes)[:3]
@@ -53,8 +53,18 @@ def test_reroll_check_rerolls_one_label_and_scores_like_the_training_draws(tmp_p
     assert r["rows"]["real"]["draws"]["mmd_e3"]["mean"] == 1e3 * M.mmd(d)
     assert r["rows"]["real"]["draws"]["pool"] == 3
 
+    # the decoded row: the same shapes, every part re-made by the implicit decoder in place
+    session = E.open_session("chair", bundle)
+    dec = np.stack(RC.decoded_points(session, ds, shapes, progress=False))
+    assert dec.shape == real.shape and not np.array_equal(dec, real)
+    dd = M.chamfer_matrix(dec, ref)
+    assert r["rows"]["decoded"]["draws"]["mmd_e3"]["mean"] == 1e3 * M.mmd(dd)
+    # a decoded chair stays near its real self: nearer than to any other training chair
+    self_cd = M.chamfer_matrix(dec, real)
+    assert (np.argmin(self_cd, axis=1) == np.arange(len(shapes))).all()
+
     # the rerolled shapes are the real ones but for the back; a shape without one is as it was
-    pts, info = RC.reroll_label(E.open_session("chair", bundle), ds, shapes, "back", "cimle",
+    pts, info = RC.reroll_label(session, ds, shapes, "back", "cimle",
                                 progress=False)
     assert info["rerolled"] == row["rerolled"] and info["failed"] == 0
     for k, s in enumerate(shapes):
@@ -62,6 +72,7 @@ def test_reroll_check_rerolls_one_label_and_scores_like_the_training_draws(tmp_p
     if info["rerolled"] >= 2:
         assert info["code_spread"]["real"] > 0 and info["code_spread"]["suggested"] > 0
     assert "| back rerolled |" in RC.table(r) and "| real |" in RC.table(r)
+    assert "| real, every part decoded |" in RC.table(r)
     with pytest.raises(SystemExit, match="unknown label"):
         RC.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--label", "wheels", "--shapes", "1", "--quiet"])

@@ -14,6 +14,10 @@ are not. It also reports how widely the chosen suggestions' codes spread about t
 against the real parts' codes of the same shapes (a PSN that collapses towards typical parts
 spreads less).
 
+``--decoded`` adds a row of the same real shapes with every part re-made from its own PCN code by
+the implicit decoder, at its true placement: the best any PSN can score through this bundle's
+decoder, so a gap between it and the real row is the decoder's, not a PSN's.
+
 Shapes are meshed and sampled as the evaluation's synthesis (``shape_points``, 2048 points,
 seeded by the shape's rank), and each round is seeded by the shape's rank too, so a run is
 reproducible.
@@ -87,6 +91,26 @@ def real_points(ds, shapes: np.ndarray) -> list[np.ndarray]:
             for rank, sh in enumerate(shapes)]
 
 
+def decoded_points(session, ds, shapes: np.ndarray, progress: bool = True
+                   ) -> list[np.ndarray]:
+    """The shapes with every part meshed from its own PCN code by the implicit decoder at its
+    true placement, sampled as ``real_points`` samples them."""
+    frame = Frame((0.0, 0.0, 0.0), 1.0)
+    out = []
+    for rank, sh in enumerate(tqdm(shapes, desc="decoded", disable=not progress)):
+        parts = np.asarray(list(ds.parts_of_shape(int(sh))))
+        with torch.no_grad():
+            z = pipeline.encode(session.models, ds.part_grids(parts))
+        meshes = []
+        for q, p in enumerate(parts):
+            verts, faces = pipeline.mesh_latent(session.models, z[q], 64)
+            meshes.append((pipeline.to_world(verts, float(ds.scale[p]),
+                                             np.asarray(ds.translation[p], np.float64), frame),
+                           faces))
+        out.append(shape_points(meshes, seed=rank))
+    return out
+
+
 def run(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     torch.set_num_threads(max(1, args.threads))
@@ -104,6 +128,10 @@ def run(args: argparse.Namespace) -> dict:
                  "dataset_hash": ds.meta.get("hash"), "rows": {}}
     out["rows"]["real"] = {"draws": reference_draws(np.stack(real_points(ds, shapes)), ref,
                                                     args.draw, target_cov=TARGET_COV)}
+    if args.decoded:
+        pts = decoded_points(session, ds, shapes, progress=not args.quiet)
+        out["rows"]["decoded"] = {"draws": reference_draws(np.stack(pts), ref, args.draw,
+                                                           target_cov=TARGET_COV)}
     for label in labels:
         pts, info = reroll_label(session, ds, shapes, label, args.psn, progress=not args.quiet)
         info["draws"] = reference_draws(np.stack(pts), ref, args.draw, target_cov=TARGET_COV)
@@ -122,8 +150,10 @@ def table(result: dict) -> str:
         d = row["draws"]
         cell = " | ".join(f"{d[k]['mean']:.{p}f} +- {d[k]['sd']:.{p}f}"
                           for k, p in (("cov_pct", 1), ("mmd_e3", 3), ("jsd_e2", 3)))
-        if name == "real":
-            lines.append(f"| real | - | - | {cell} | {100 * d['share_cov_at_target']:.0f} % | - |")
+        if name in ("real", "decoded"):
+            what = "real" if name == "real" else "real, every part decoded"
+            lines.append(f"| {what} | - | - | {cell} | {100 * d['share_cov_at_target']:.0f} % "
+                         f"| - |")
         else:
             sp = row["code_spread"]
             lines.append(f"| {name} rerolled | {row['rerolled']} | {row['failed']} | {cell} | "
@@ -142,6 +172,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--shapes", type=int, default=0, help="first N training shapes (default all)")
     p.add_argument("--n", type=int, default=N_ITEMS, help="test shapes scored against")
     p.add_argument("--draw", type=int, default=N_ITEMS, help="shapes per random draw")
+    p.add_argument("--decoded", action="store_true",
+                   help="add a row of the real shapes with every part re-made by the implicit "
+                        "decoder at its true placement (the decoder's ceiling)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", help="write the result here")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
