@@ -246,3 +246,12 @@ def test_a_refitted_prior_joins_a_shipped_bundle(tmp_path):
     assert ts["prior"] == 123.0
     assert ts["total"] == pytest.approx(sum(v for k, v in ts.items() if k != "total"), abs=0.01)
     assert weights.load_bundle(bundle)["modules"]["prior"].config.components == 4
+    # trained on the bundle's own data: no provenance note; on a regenerated dataset (another
+    # hash), the manifest says which data that model came from
+    assert "models_from" not in man["dataset"]
+    (run / "dataset.json").write_text(json.dumps({"hash": "f" * 64}))
+    man = export.add_to_bundle(run, bundle, "prior", "prior")
+    assert man["dataset"]["models_from"] == {"prior": {"hash": "f" * 64, "stage": "prior"}}
+    assert man["dataset_hash"] == before["dataset_hash"]
+    (run / "dataset.json").write_text(json.dumps({"hash": before["dataset_hash"]}))
+    assert export.add_to_bundle(run, bundle, "prior", "prior")["dataset"]["models_from"] == {}

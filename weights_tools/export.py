@@ -102,11 +102,21 @@ def unpack(bundle: str | Path, run: str | Path) -> dict:
 def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) -> dict:
     """Copy one model a run trained on top of a shipped bundle (``unpack``, then a stage such
     as the placement sampler) into that bundle: every other file and manifest field stays as
-    it is; the stage's metrics and training time join the manifest's."""
+    it is; the stage's metrics and training time join the manifest's. A model the run trained on
+    data other than the bundle's (a dataset regenerated since, with another hash) is recorded
+    under "dataset" "models_from", so the manifest never claims the bundle's data for it."""
     run, bundle = Path(run), Path(bundle)
     info = json.loads((bundle / weights.MANIFEST).read_text())
     weights.load_bundle(bundle)  # only a bundle that verifies is added to
     _copy_verified(run / "weights", bundle, name)
+    run_hash = _run_json(run, "dataset.json").get("hash")
+    summary = dict(info.get("dataset") or {})
+    origin = {k: v for k, v in summary.get("models_from", {}).items() if k != name}
+    if run_hash and run_hash != info.get("dataset_hash"):
+        origin[name] = {"hash": run_hash, "stage": stage}
+    if origin or "models_from" in summary:
+        summary["models_from"] = origin
+        info["dataset"] = summary
     info.setdefault("metrics", {}).update(_run_json(run, "metrics.json").get(stage, {}))
     seconds = _run_json(run, "timings.json").get(stage)
     if seconds is not None:
