@@ -255,3 +255,9 @@ def test_a_refitted_prior_joins_a_shipped_bundle(tmp_path):
     assert man["dataset_hash"] == before["dataset_hash"]
     (run / "dataset.json").write_text(json.dumps({"hash": before["dataset_hash"]}))
     assert export.add_to_bundle(run, bundle, "prior", "prior")["dataset"]["models_from"] == {}
+    # a reconstruction stage's figures are the pcn's, re-measured: they join with its time
+    metrics = json.loads((run / "metrics.json").read_text())
+    (run / "metrics.json").write_text(json.dumps({**metrics, "pcn": {"pcn_iou": 0.5}}))
+    (run / "timings.json").write_text(json.dumps({**times, "reconstruction": 45.0}))
+    man = export.add_to_bundle(run, bundle, "pcn", "reconstruction")
+    assert man["metrics"]["pcn_iou"] == 0.5 and man["training_seconds"]["reconstruction"] == 45.0

@@ -117,7 +117,9 @@ def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) ->
     if origin or "models_from" in summary:
         summary["models_from"] = origin
         info["dataset"] = summary
-    info.setdefault("metrics", {}).update(_run_json(run, "metrics.json").get(stage, {}))
+    # the placement and reconstruction stages re-measure the PCN, and record it as the pcn's
+    metrics_key = {"placement": "pcn", "reconstruction": "pcn"}.get(stage, stage)
+    info.setdefault("metrics", {}).update(_run_json(run, "metrics.json").get(metrics_key, {}))
     seconds = _run_json(run, "timings.json").get(stage)
     if seconds is not None:
         from .train import with_total
