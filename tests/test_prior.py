@@ -257,7 +257,16 @@ def test_a_refitted_prior_joins_a_shipped_bundle(tmp_path):
     assert export.add_to_bundle(run, bundle, "prior", "prior")["dataset"]["models_from"] == {}
     # a reconstruction stage's figures are the pcn's, re-measured: they join with its time
     metrics = json.loads((run / "metrics.json").read_text())
-    (run / "metrics.json").write_text(json.dumps({**metrics, "pcn": {"pcn_iou": 0.5}}))
     (run / "timings.json").write_text(json.dumps({**times, "reconstruction": 45.0}))
+    (run / "metrics.json").write_text(json.dumps(
+        {**metrics, "pcn": {"pcn_iou": 0.5, "placed_iou": 0.4, "placed_iou_gt_placement": 0.7}}))
+    assert "placed_iou_voxel" in before["metrics"]  # re-measured by the evaluation
     man = export.add_to_bundle(run, bundle, "pcn", "reconstruction")
     assert man["metrics"]["pcn_iou"] == 0.5 and man["training_seconds"]["reconstruction"] == 45.0
+    # training's placed IoU is the reconstruction's: the manifest's voxel figure; the mesh
+    # figures of the old pcn are dropped, and no longer listed as the evaluation's
+    m = man["metrics"]
+    assert m["placed_iou_voxel"] == 0.4 and m["placed_iou_gt_placement_voxel"] == 0.7
+    assert "placed_iou" not in m and "placed_iou_gt_placement" not in m
+    keys = man["metrics_remeasured"]["keys"]
+    assert "pcn_iou" not in keys and "placed_iou" not in keys and "decoder_iou" in keys

@@ -99,6 +99,31 @@ def unpack(bundle: str | Path, run: str | Path) -> dict:
     return info
 
 
+# Placed IoU of the implicit decoder's mesh, under the names a manifest re-measured by
+# ``evaluate --update-manifest`` gives them; training measures the PCN's voxel reconstruction
+# under the same names (the evaluation's ``*_voxel``).
+MESH_PLACED_KEYS = ("placed_iou", "placed_iou_gt_placement")
+
+
+def _joined_metrics(metrics: dict, info: dict, name: str, new: dict) -> dict:
+    """A manifest's metrics with a stage's ``new`` figures for model ``name`` joined in. In a
+    manifest the evaluation re-measured (it has ``placed_iou_voxel``), training's placed IoU
+    goes in as the voxel figure it is, and a new pcn or decoder drops the mesh figures, which
+    no longer describe the bundle (until the evaluation measures them again)."""
+    new = dict(new)
+    remeasured = info.get("metrics_remeasured")
+    if "placed_iou_voxel" in metrics:
+        for k in MESH_PLACED_KEYS:
+            if k in new:
+                new[f"{k}_voxel"] = new.pop(k)
+        if name in ("pcn", "decoder"):
+            metrics = {k: v for k, v in metrics.items() if k not in MESH_PLACED_KEYS}
+    if remeasured:  # keys a stage replaced or dropped are no longer the evaluation's
+        info["metrics_remeasured"] = {**remeasured, "keys": [
+            k for k in remeasured.get("keys", []) if k in metrics and k not in new]}
+    return {**metrics, **new}
+
+
 def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) -> dict:
     """Copy one model a run trained on top of a shipped bundle (``unpack``, then a stage such
     as the placement sampler) into that bundle: every other file and manifest field stays as
@@ -119,7 +144,8 @@ def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) ->
         info["dataset"] = summary
     # the placement and reconstruction stages re-measure the PCN, and record it as the pcn's
     metrics_key = {"placement": "pcn", "reconstruction": "pcn"}.get(stage, stage)
-    info.setdefault("metrics", {}).update(_run_json(run, "metrics.json").get(metrics_key, {}))
+    info["metrics"] = _joined_metrics(info.get("metrics", {}), info, name, _run_json(
+        run, "metrics.json").get(metrics_key, {}))
     seconds = _run_json(run, "timings.json").get(stage)
     if seconds is not None:
         from .train import with_total
