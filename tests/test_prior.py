@@ -248,19 +248,29 @@ def test_a_refitted_prior_joins_a_shipped_bundle(tmp_path):
     assert weights.load_bundle(bundle)["modules"]["prior"].config.components == 4
     # trained on the bundle's own data: no provenance note; on a regenerated dataset (another
     # hash), the manifest says which data that model came from
-    assert "models_from" not in man["dataset"]
+    others = before["dataset"].get("models_from", {})  # the shipped bundle's own records
+    assert "prior" not in others
+    assert man["dataset"].get("models_from", {}) == others
     (run / "dataset.json").write_text(json.dumps({"hash": "f" * 64}))
     man = export.add_to_bundle(run, bundle, "prior", "prior")
-    assert man["dataset"]["models_from"] == {"prior": {"hash": "f" * 64, "stage": "prior"}}
+    assert man["dataset"]["models_from"] == {**others,
+                                             "prior": {"hash": "f" * 64, "stage": "prior"}}
     assert man["dataset_hash"] == before["dataset_hash"]
     (run / "dataset.json").write_text(json.dumps({"hash": before["dataset_hash"]}))
-    assert export.add_to_bundle(run, bundle, "prior", "prior")["dataset"]["models_from"] == {}
+    assert export.add_to_bundle(run, bundle, "prior", "prior")["dataset"]["models_from"] == others
     # a reconstruction stage's figures are the pcn's, re-measured: they join with its time
     metrics = json.loads((run / "metrics.json").read_text())
     (run / "timings.json").write_text(json.dumps({**times, "reconstruction": 45.0}))
     (run / "metrics.json").write_text(json.dumps(
         {**metrics, "pcn": {"pcn_iou": 0.5, "placed_iou": 0.4, "placed_iou_gt_placement": 0.7}}))
     assert "placed_iou_voxel" in before["metrics"]  # re-measured by the evaluation
+    # as ``evaluate --update-manifest`` leaves it: these keys are the evaluation's
+    info = {k: v for k, v in json.loads((bundle / weights.MANIFEST).read_text()).items()
+            if k not in ("models", "files")}
+    info["metrics"] = {**info["metrics"], "placed_iou": 0.69, "placed_iou_gt_placement": 0.85}
+    info["metrics_remeasured"] = {"command": "evaluate", "keys": [
+        "pcn_iou", "decoder_iou", "placed_iou", "placed_iou_voxel", "placement_scale_error"]}
+    weights.write_manifest(bundle, info)
     man = export.add_to_bundle(run, bundle, "pcn", "reconstruction")
     assert man["metrics"]["pcn_iou"] == 0.5 and man["training_seconds"]["reconstruction"] == 45.0
     # training's placed IoU is the reconstruction's: the manifest's voxel figure; the mesh
@@ -268,5 +278,7 @@ def test_a_refitted_prior_joins_a_shipped_bundle(tmp_path):
     m = man["metrics"]
     assert m["placed_iou_voxel"] == 0.4 and m["placed_iou_gt_placement_voxel"] == 0.7
     assert "placed_iou" not in m and "placed_iou_gt_placement" not in m
-    keys = man["metrics_remeasured"]["keys"]
-    assert "pcn_iou" not in keys and "placed_iou" not in keys and "decoder_iou" in keys
+    replaced = {"pcn_iou", "placed_iou", "placed_iou_gt_placement", "placed_iou_voxel",
+                "placed_iou_gt_placement_voxel"}
+    assert man["metrics_remeasured"]["keys"] == ["decoder_iou", "placement_scale_error"]
+    assert not replaced & set(man["metrics_remeasured"]["keys"])
