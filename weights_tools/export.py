@@ -105,23 +105,24 @@ def unpack(bundle: str | Path, run: str | Path) -> dict:
 MESH_PLACED_KEYS = ("placed_iou", "placed_iou_gt_placement")
 
 
-def _joined_metrics(metrics: dict, info: dict, name: str, new: dict) -> dict:
-    """A manifest's metrics with a stage's ``new`` figures for model ``name`` joined in. In a
-    manifest the evaluation re-measured (it has ``placed_iou_voxel``), training's placed IoU
-    goes in as the voxel figure it is, and a new pcn or decoder drops the mesh figures, which
-    no longer describe the bundle (until the evaluation measures them again)."""
+def _joined_metrics(metrics: dict, remeasured: dict | None, name: str, new: dict
+                    ) -> tuple[dict, dict | None]:
+    """A manifest's metrics and "metrics_remeasured" record with a stage's ``new`` figures for
+    model ``name`` joined in. In a manifest the evaluation re-measured (it has
+    ``placed_iou_voxel``), training's placed IoU goes in as the voxel figure it is, and a new
+    pcn or decoder drops the mesh figures, which no longer describe the bundle (until the
+    evaluation measures them again); keys replaced or dropped leave the record."""
     new = dict(new)
-    remeasured = info.get("metrics_remeasured")
     if "placed_iou_voxel" in metrics:
         for k in MESH_PLACED_KEYS:
             if k in new:
                 new[f"{k}_voxel"] = new.pop(k)
         if name in ("pcn", "decoder"):
             metrics = {k: v for k, v in metrics.items() if k not in MESH_PLACED_KEYS}
-    if remeasured:  # keys a stage replaced or dropped are no longer the evaluation's
-        info["metrics_remeasured"] = {**remeasured, "keys": [
-            k for k in remeasured.get("keys", []) if k in metrics and k not in new]}
-    return {**metrics, **new}
+    if remeasured:
+        remeasured = {**remeasured, "keys": [k for k in remeasured.get("keys", [])
+                                             if k in metrics and k not in new]}
+    return {**metrics, **new}, remeasured
 
 
 def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) -> dict:
@@ -144,8 +145,11 @@ def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) ->
         info["dataset"] = summary
     # the placement and reconstruction stages re-measure the PCN, and record it as the pcn's
     metrics_key = {"placement": "pcn", "reconstruction": "pcn"}.get(stage, stage)
-    info["metrics"] = _joined_metrics(info.get("metrics", {}), info, name, _run_json(
-        run, "metrics.json").get(metrics_key, {}))
+    info["metrics"], remeasured = _joined_metrics(
+        info.get("metrics", {}), info.get("metrics_remeasured"), name,
+        _run_json(run, "metrics.json").get(metrics_key, {}))
+    if remeasured:
+        info["metrics_remeasured"] = remeasured
     seconds = _run_json(run, "timings.json").get(stage)
     if seconds is not None:
         from .train import with_total
