@@ -132,6 +132,22 @@ def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) ->
     data other than the bundle's (a dataset regenerated since, with another hash) is recorded
     under "dataset" "models_from", so the manifest never claims the bundle's data for it."""
     run, bundle = Path(run), Path(bundle)
+    # Every file the add writes, as it was: a failure (a bundle over the size limit, a model
+    # that does not load) puts them back, so the bundle is never left half-changed.
+    touched = [bundle / weights.MANIFEST, bundle / f"{name}.safetensors", bundle / f"{name}.json"]
+    before = {p: p.read_bytes() if p.is_file() else None for p in touched}
+    try:
+        return _add_to_bundle(run, bundle, name, stage)
+    except BaseException:
+        for p, data in before.items():
+            if data is None:
+                p.unlink(missing_ok=True)
+            else:
+                p.write_bytes(data)
+        raise
+
+
+def _add_to_bundle(run: Path, bundle: Path, name: str, stage: str) -> dict:
     info = json.loads((bundle / weights.MANIFEST).read_text())
     weights.load_bundle(bundle)  # only a bundle that verifies is added to
     _copy_verified(run / "weights", bundle, name)

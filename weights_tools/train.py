@@ -22,8 +22,9 @@ import torch
 
 # what --stage all runs, in this order; the refiner (train_refiner) learns to correct the
 # pcn stage's assembly-aware head, so it follows that stage (and must re-run after "placement"),
-# as must the placement sampler (train_sampler), which reads that head's features
-STAGES = ("pcn", "refiner", "sampler", "decoder", "psn", "prior")
+# as must the placement sampler (train_sampler), which reads that head's features; the part
+# bank (train_bank) trains nothing: it holds the pcn's codes of the training split's parts
+STAGES = ("pcn", "refiner", "sampler", "decoder", "psn", "bank", "prior")
 # Optional: more localiser-only epochs at a lower rate on a trained pcn stage (train_pcn's
 # refine_placement); it leaves the autoencoder alone, so later stages need not re-run.
 # "reconstruction" (refine_reconstruction): more epochs for the PCN's voxel decoder alone; the
@@ -194,8 +195,8 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
         seed_everything(seed)
         t0 = time.time()
         add_time = adds_to_earlier_time(out, stage, warm_start)
-        if stage in ("pcn", "decoder", "placement", "refiner", "reconstruction", "sampler") \
-                and data is None:
+        if stage in ("pcn", "decoder", "placement", "refiner", "reconstruction", "sampler",
+                     "bank") and data is None:
             t1 = time.time()
             data = train_pcn.prepare_data(ds)
             print(f"[data] {data.part32.shape[0]} parts ({len(data.train)} train, "
@@ -240,6 +241,10 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             flat.update({f"psn_{k}": v for k, v in results[stage].items()
                          if isinstance(v, dict) and k != "classifier"})
             train_pcn._update_metrics(out, "psn", flat)
+        elif stage == "bank":
+            from weights_tools.train_bank import train_bank
+
+            results[stage] = train_bank(out, data, ds, device)
         elif stage == "prior":
             from weights_tools.train_prior import COMPONENTS, train_prior
 

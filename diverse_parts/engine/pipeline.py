@@ -64,6 +64,9 @@ class Models:
     # per label: the labels its parts sit above in the training split (manifest "dataset"
     # "label_above"); the selection filter ranks a candidate on the wrong side last
     label_above: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    # the training split's part codes (models/part_bank.py): selection ranks a candidate unlike
+    # every real part of its label after the others; None (older bundles) ranks none so
+    part_bank: torch.nn.Module | None = None
 
 
 @dataclass
@@ -448,12 +451,15 @@ class NoPartError(AssemblyError):
 
 def candidate_scores(models: Models, cond: Condition, filters: FilterConfig, labels: np.ndarray,
                      t: torch.Tensor, placed: torch.Tensor, asm32: np.ndarray,
-                     fine: np.ndarray | None = None) -> CandidateScores:
+                     fine: np.ndarray | None = None, vox: torch.Tensor | None = None
+                     ) -> CandidateScores:
     """Step 7's scores of candidates (label ids ``labels``, translations ``t``, placed volumes
     ``placed [m,1,32,32,32]``) against the assembly at 32^3: overlap within their label's limit,
     contact, the label order. ``fine [m,64,64,64]``: the same volumes placed on the 64^3 shape
     grid, where contact and emptiness are judged instead: at 32^3 a leg or a neck's top,
-    a voxel thin, resamples below the occupancy level and reads as empty or floating."""
+    a voxel thin, resamples below the occupancy level and reads as empty or floating.
+    ``vox [m,1,32,32,32]``: the candidates' voxel reconstructions, for the bundle's part bank
+    (like no real part of their label)."""
     names = [models.labels[int(lb)] for lb in labels]
     scores = placement_scores(placed[:, 0].numpy(), asm32, filters)
     if fine is not None:
@@ -462,7 +468,18 @@ def candidate_scores(models: Models, cond: Condition, filters: FilterConfig, lab
     scores.limit = overlap_limits(names, models.overlap_limit, filters)
     scores.misordered = misordered(names, t[:, 2].numpy(), cond.present_heights,
                                    models.label_above)
+    if models.part_bank is not None and vox is not None:
+        scores.implausible = ~models.part_bank.plausible(reconstruction_code(models, vox), labels)
     return scores
+
+
+@torch.no_grad()
+def reconstruction_code(models: Models, vox: torch.Tensor) -> torch.Tensor:
+    """The code of what a candidate decodes to (its voxel reconstruction ``vox``, encoded
+    again): the part bank judges the shape the artist would see, not the raw draw. A draw from a
+    Gaussian prior lies far from every real code even when it decodes to a clean seat; a melted
+    draw's reconstruction encodes far from every real part."""
+    return models.autoencoder.encode(vox).clamp(0.0, 1.0)
 
 
 def placed_fine(vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> np.ndarray:
@@ -548,7 +565,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         near = d < filters.min_latent_distance
         allowed = ~near if allowed is None else (allowed & ~near)
     fine = np.concatenate(fines) if fines else placed_fine(vox, s, t)
-    scores = candidate_scores(models, cond, filters, labels, t, placed, asm32, fine=fine)
+    scores = candidate_scores(models, cond, filters, labels, t, placed, asm32, fine=fine, vox=vox)
     names = [models.labels[int(lb)] for lb in labels]
     # Rank every candidate (filter-passing ones first, most diverse first); mesh down the
     # ranking until n meshes exist: the implicit decoder can find a part empty that the
@@ -558,6 +575,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     if wanted is not None:
         ranking = [i for i in ranking if allowed[i]]
     passing = stats.kept
+    # ranks below ``plausible`` pass every rule and are like some real part of their label
+    plausible = passing - stats.implausible
     stats.kept = stats.fallback = 0
     lap("place", 0.3)
     contact = ContactField.of(cond.grid) if filters.snap_voxels > 0 else None
@@ -567,21 +586,26 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
                                       [names[j] for j in cand], tt, cond.present_heights,
                                       models.label_above))
     suggestions: list[Suggestion] = []
-    # Meshes of candidates that touched at 32^3 but whose decoded part stays detached after the
-    # snap, or has a piece that touches nothing: handed back only if too few others mesh (at
-    # most max(n, 4) of them, bounding the extra decodes; automated synthesis asks for n = 1).
+    # Meshes of plausible candidates that touched at 32^3 but whose decoded part stays detached
+    # after the snap, or has a piece that touches nothing: handed back only if too few others
+    # mesh (at most max(n, 4) of them, bounding the extra decodes; automated synthesis asks for
+    # n = 1), but before any candidate that fails a rule or is like no real part: a set of
+    # bar-stool legs with one leg short of the seat beat the melted tangle that touched it
+    # (chair_0000 of the demo).
     held: list[Suggestion] = []
     # A fallback on the wrong side of the assembly (arms under a seat) is the worst fault of
-    # all: meshed only after the held parts, if still too few.
+    # all: meshed only after every other, if still too few.
     wrong_side: list[tuple[int, int]] = []
 
     def meshing_order() -> Iterator[tuple[int, int] | None]:
-        for rank, i in label_spread_order(ranking, passing, names, suggestions, n):
+        for rank, i in label_spread_order(ranking, plausible, names, suggestions, n):
+            if rank >= plausible:
+                yield None  # the held parts' turn
             if rank >= passing and scores.misordered[i]:
                 wrong_side.append((rank, i))
                 continue
             yield rank, i
-        yield None  # the held parts' turn
+        yield None
         yield from wrong_side
 
     for item in meshing_order():
@@ -611,8 +635,9 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i]),
                     "misordered": bool(scores.misordered[i]),
                     "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap),
-                    "detached_pieces": int(pieces)})
-        if rank < passing and left_off(gap, pieces) and len(held) < max(n, 4):
+                    "detached_pieces": int(pieces), "passed": rank < passing,
+                    "plausible": scores.implausible is None or not bool(scores.implausible[i])})
+        if rank < plausible and left_off(gap, pieces) and len(held) < max(n, 4):
             held.append(sug)
             stats.detached += 1
             continue

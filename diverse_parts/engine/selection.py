@@ -52,6 +52,7 @@ class FilterStats:
     kept: int = 0
     fallback: int = 0  # returned although filtered out, because too few candidates passed
     detached: int = 0  # passed at 32^3 but its mesh does not reach the assembly: held back
+    implausible: int = 0  # passed (and kept), but unlike every real part of its label (part bank)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -67,6 +68,9 @@ class CandidateScores:
     limit: np.ndarray | None = None
     # [m] bool: above or below a present part against the training split's order (misordered)
     misordered: np.ndarray | None = None
+    # [m] bool: farther from every real part of its label than the bank's threshold
+    # (models/part_bank.py); ranked after the plausible ones that pass
+    implausible: np.ndarray | None = None
 
     def overlaps(self, cfg: FilterConfig) -> np.ndarray:
         """[m] bool: overlapping the assembly by more than the candidate's limit."""
@@ -155,31 +159,42 @@ def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: Fi
         d = np.linalg.norm(np.asarray(others) - latents[i], axis=1) / np.sqrt(dim)
         return float(d.min())
 
-    pool = [i for i in range(m) if ok[i]]
+    implausible = (np.zeros(m, dtype=bool) if scores.implausible is None
+                   else np.asarray(scores.implausible, dtype=bool))
     dup = set()
-    while pool and len(chosen) < n:
-        # Farthest-point selection; the first pick (nothing to compare with) is the first
-        # candidate, i.e. an ordinary sample of the PSN.
-        dists = [min_dist(i) for i in pool]
-        best = int(np.argmax(dists))
-        if dists[best] < cfg.min_latent_distance:
-            dup.update(pool)  # everything left duplicates something shown
-            break
-        chosen.append(pool.pop(best))
-        for i in list(pool):
-            if min_dist(i) < cfg.min_latent_distance:
-                dup.add(i)
-                pool.remove(i)
+
+    def farthest(pool: list[int]) -> None:
+        while pool and len(chosen) < n:
+            # Farthest-point selection; the first pick (nothing to compare with) is the first
+            # candidate, i.e. an ordinary sample of the PSN.
+            dists = [min_dist(i) for i in pool]
+            best = int(np.argmax(dists))
+            if dists[best] < cfg.min_latent_distance:
+                dup.update(pool)  # everything left duplicates something shown
+                break
+            chosen.append(pool.pop(best))
+            for i in list(pool):
+                if min_dist(i) < cfg.min_latent_distance:
+                    dup.add(i)
+                    pool.remove(i)
+
+    # Passing parts like some real part first; farthest-point picks extremes, and without the
+    # tier it reached the melted ones as soon as the first pick was held back.
+    farthest([i for i in range(m) if ok[i] and not implausible[i]])
+    stats.implausible = -len(chosen)
+    farthest([i for i in range(m) if ok[i] and implausible[i]])
+    stats.implausible += len(chosen)
     stats.duplicate = len(dup)
     stats.kept = len(chosen)
     if len(chosen) < n:
         # Too few passed: fill with the least bad of the rest, farthest first, never empty;
         # a wanted label (requested, or one the assembly lacks) before any placement concern,
-        # and a part on the wrong side of the assembly last of those.
+        # and a part on the wrong side of the assembly last of those; a part like no real one
+        # after the placement concerns.
         rest = [i for i in range(m) if i not in chosen and not empty[i]]
         rest.sort(key=lambda i: (allowed is not None and not allowed[i], bool(wrong_side[i]),
                                  bool(too_deep[i]), not scores.contact[i],
-                                 -min_dist(i)))
+                                 bool(implausible[i]), -min_dist(i)))
         for i in rest[: n - len(chosen)]:
             chosen.append(i)
             stats.fallback += 1

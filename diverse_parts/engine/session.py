@@ -83,6 +83,7 @@ def load_models(bundle: Path, device: str = "cpu") -> tuple[Models, dict]:
                     refiner=mods.get("refiner") if use_aware else None,
                     placement_sampler=mods.get("placement_sampler") if use_aware else None,
                     overlap_limit=dict(summary.get("part_overlap") or {}),
+                    part_bank=mods.get("part_bank"),
                     label_above={lb: tuple(v)
                                  for lb, v in (summary.get("label_above") or {}).items()})
     prior = mods.get("prior")

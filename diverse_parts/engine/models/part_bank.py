@@ -1,0 +1,107 @@
+"""The codes of the training split's real parts, per label: how far is a candidate from any?
+
+A PSN can draw a latent that no real part is near (session 27's h = 16 cIMLE draws half its
+chair legs farther from every real legs code than 95 % of the test legs are); such a code
+decodes to a melted part that still touches the assembly and passes every placement rule.
+Selection ranks the candidates this bank calls implausible after the plausible ones
+(``selection.select_diverse``), so they are shown only when too few others pass.
+
+The codes are stored as bytes (a latent lies in (0, 1); 1/255 steps move a distance by far
+less than the thresholds' 0.1), which keeps a bundle under the size limit.
+Distances are per-dimension RMS (as ``FilterConfig.min_latent_distance``). A label's threshold
+is a percentile of its held-out parts' distances to the bank: a real part unseen in training
+lies within it that often.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from .config import ConfigBase
+
+PERCENTILE = 95.0
+# A threshold never falls below the distance under which selection calls two codes duplicates
+# (FilterConfig.min_latent_distance): procedural guitar necks are all alike, and at their 95th
+# percentile (0.003) every candidate neck would read as like no real one.
+FLOOR = 0.05
+
+
+@dataclass
+class PartBankConfig(ConfigBase):
+    count: int = 0                # codes in the bank
+    latent_dim: int = 128
+    labels: tuple = ()            # label names, index order
+    threshold: tuple = ()         # per label: the largest plausible distance (per-dim RMS)
+    percentile: float = PERCENTILE
+    floor: float = FLOOR
+
+
+class PartCodeBank(nn.Module):
+    def __init__(self, config: PartBankConfig):
+        super().__init__()
+        self.config = config
+        self.register_buffer("codes_u8", torch.zeros(config.count, config.latent_dim,
+                                                     dtype=torch.uint8))
+        self.register_buffer("label", torch.zeros(config.count, dtype=torch.uint8))
+
+    @property
+    def codes(self) -> torch.Tensor:
+        return self.codes_u8.float() / 255.0
+
+    @torch.no_grad()
+    def distance(self, z: torch.Tensor | np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """[m] per-dimension RMS distance of each code ``z[k]`` to the nearest bank code of
+        label ``labels[k]`` (inf for a label the bank has no code of)."""
+        z = torch.as_tensor(np.asarray(z), dtype=torch.float32)
+        labels = np.asarray(labels, dtype=np.int64)
+        codes, bank_label = self.codes, self.label.numpy().astype(np.int64)
+        out = np.full(len(z), np.inf)
+        for lb in np.unique(labels):
+            rows, pool = labels == lb, bank_label == lb
+            if pool.any():
+                d = torch.cdist(z[torch.as_tensor(rows)], codes[torch.as_tensor(pool)])
+                out[rows] = (d.min(1).values / np.sqrt(z.shape[1])).numpy()
+        return out
+
+    def plausible(self, z: torch.Tensor | np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """[m] bool: within the threshold of its label (a label without one: plausible)."""
+        labels = np.asarray(labels, dtype=np.int64)
+        limit = np.array([self.config.threshold[lb] if lb < len(self.config.threshold)
+                          else np.inf for lb in labels], dtype=float)
+        return self.distance(z, labels) <= limit
+
+    @classmethod
+    def fit(cls, codes: np.ndarray, labels: np.ndarray, held_codes: np.ndarray,
+            held_labels: np.ndarray, names: tuple[str, ...],
+            percentile: float = PERCENTILE, floor: float = FLOOR) -> "PartCodeBank":
+        """A bank of ``codes`` (the training split's parts); each label's threshold is the
+        ``percentile`` of its held-out parts' distances to the bank, at least ``floor``. A label with fewer than 5
+        held-out parts takes its bank codes' leave-one-out distances instead; one with fewer
+        than 5 codes in all gets 1.0 (the latents lie in [0, 1]: everything passes)."""
+        quantised = np.clip(np.rint(np.asarray(codes, np.float64) * 255), 0, 255).astype(np.uint8)
+        codes = quantised.astype(np.float32) / 255.0  # as saved and loaded
+        labels = np.asarray(labels, np.int64)
+        held_codes = np.asarray(held_codes, np.float32)
+        held_labels = np.asarray(held_labels, np.int64)
+        cfg = PartBankConfig(count=len(codes), latent_dim=codes.shape[1], labels=tuple(names),
+                             percentile=float(percentile), floor=float(floor))
+        bank = cls(cfg)
+        bank.codes_u8.copy_(torch.from_numpy(quantised))
+        bank.label.copy_(torch.from_numpy(labels.astype(np.uint8)))
+        threshold = []
+        for lb in range(len(names)):
+            held, own = held_codes[held_labels == lb], codes[labels == lb]
+            if len(held) >= 5:
+                d = bank.distance(held, np.full(len(held), lb))
+            elif len(own) >= 5:
+                full = torch.cdist(torch.from_numpy(own), torch.from_numpy(own))
+                full.fill_diagonal_(np.inf)
+                d = (full.min(1).values / np.sqrt(codes.shape[1])).numpy()
+            else:
+                d = np.ones(1)
+            threshold.append(round(max(float(np.percentile(d, percentile)), floor), 6))
+        cfg.threshold = tuple(threshold)
+        return bank

@@ -1,0 +1,54 @@
+"""The ``bank`` stage: the part code bank selection judges candidates against.
+
+``python -m weights_tools train --stage bank --category chair --data data/chair --out runs/chair``
+writes ``<run>/weights/part_bank`` (``engine/models/part_bank.py``): the codes of the training
+split's parts as the run's PCN reconstructs them (each reconstruction encoded again, as
+``pipeline.reconstruction_code`` encodes a candidate's), and per label the distance that the
+test split's parts stay within ``percentile`` % of the time. Nothing trains: it reads the pcn
+stage, so it must run again after that one and after ``reconstruction`` (not after
+``placement`` or the PSNs).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diverse_parts.engine import weights
+from diverse_parts.engine.models.part_bank import PERCENTILE, PartCodeBank
+
+from .train_pcn import PartData, _get, _update_metrics
+from .train_refiner import reconstructions
+
+
+@torch.no_grad()
+def reconstruction_codes(ae, data: PartData, idx: np.ndarray, device: str = "cpu",
+                         bs: int = 64) -> np.ndarray:
+    """Codes of parts ``idx`` as a candidate's are taken: encode, decode, encode again."""
+    recs = reconstructions(ae, data, idx, device, bs)
+    return torch.cat([ae.encode(recs[a:a + bs].float().to(device)).cpu()
+                      for a in range(0, len(idx), bs)]).numpy()
+
+
+def train_bank(run_dir: str | Path, data: PartData, ds, device: str = "cpu",
+               percentile: float = PERCENTILE) -> dict:
+    """Build and save ``<run>/weights/part_bank``; returns each label's threshold and the
+    fraction of test parts within it (the percentile, up to ties)."""
+    run_dir = Path(run_dir)
+    ae = weights.load_module(run_dir / "weights", "pcn", device=device)
+    labels = np.asarray(_get(ds, "parts", "label"), dtype=np.int64)
+    names = tuple((getattr(ds, "meta", {}) or {}).get("labels") or ())
+    names = names or tuple(str(i) for i in range(int(labels.max()) + 1))
+    train = reconstruction_codes(ae, data, data.train, device)
+    test = reconstruction_codes(ae, data, data.test, device)
+    bank = PartCodeBank.fit(train, labels[data.train], test, labels[data.test], names, percentile)
+    within = bank.plausible(test, labels[data.test])
+    metrics = {"part_bank_threshold": dict(zip(names, bank.config.threshold)),
+               "part_bank_test_within": round(float(within.mean()), 4),
+               "part_bank_codes": int(bank.config.count)}
+    weights.save_module(run_dir / "weights", "part_bank", bank, bank.config,
+                        extra={"train": {"percentile": percentile, "parts": len(data.train),
+                                         "held_out": len(data.test)}})
+    _update_metrics(run_dir, "bank", metrics)
+    return metrics
