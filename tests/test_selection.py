@@ -68,6 +68,23 @@ def test_meshing_order_looks_for_an_unshown_label_while_one_passes():
     assert [i for _, i in label_spread_order(ranking, 5, names, [], n=1)] == ranking
 
 
+def test_held_parts_come_before_implausible_and_failing_ones():
+    """Ranks 0-1 pass and are like real parts, 2-3 pass but are like none, 4-6 fail a rule
+    (candidate 5, rank 4, on the wrong side of the assembly): the held parts' turn (None) comes
+    once the plausible ones are meshed, and the wrong-side one is meshed last of all."""
+    from diverse_parts.engine.pipeline import meshing_order
+
+    ranking = [6, 2, 0, 1, 5, 3, 4]
+    wrong = np.zeros(7, bool)
+    wrong[5] = True
+    wrong[0] = True  # passing: wrong side matters only for the failing ones
+    got = list(meshing_order(ranking, 2, 4, wrong, ["legs"] * 7, [], n=1))
+    assert got == [(0, 6), (1, 2), None, (2, 0), (3, 1), (5, 3), (6, 4), (4, 5)]
+    # with nothing like no real part (no bank), the held parts wait for every failing one
+    got = list(meshing_order(ranking, 4, 4, wrong, ["legs"] * 7, [], n=1))
+    assert got == [(0, 6), (1, 2), (2, 0), (3, 1), None, (5, 3), (6, 4), (4, 5)]
+
+
 def test_placement_scores_measure_overlap_and_contact():
     asm = np.zeros((8, 8, 8), bool)
     asm[:4] = True

@@ -313,6 +313,30 @@ def label_spread_order(ranking: list[int], passing: int, names: Sequence[str],
         yield q, ranking[q]
 
 
+def meshing_order(ranking: list[int], plausible: int, passing: int, wrong_side: np.ndarray,
+                  names: Sequence[str], shown: list[Suggestion], n: int
+                  ) -> Iterator[tuple[int, int] | None]:
+    """(rank, candidate) in the order to mesh them, with None where the parts held back for a
+    piece off the assembly get their turn: the plausible passing candidates (ranks below
+    ``plausible``, label-spread as ``label_spread_order``), the held parts, the passing ones
+    like no real part and those that fail a rule (down the ranking), and last the failing ones
+    on the wrong side of the assembly (``wrong_side[candidate]``: arms under a seat), the
+    worst fault of all."""
+    last: list[tuple[int, int]] = []
+    held_turn = False
+    for rank, i in label_spread_order(ranking, plausible, names, shown, n):
+        if rank >= plausible and not held_turn:
+            held_turn = True
+            yield None
+        if rank >= passing and wrong_side[i]:
+            last.append((rank, i))
+            continue
+        yield rank, i
+    if not held_turn:
+        yield None
+    yield from last
+
+
 def reconstruction_hint(vox: torch.Tensor, coarse: int = COARSE) -> np.ndarray:
     """Bool ``[coarse]^3``: the coarse cells the voxel reconstruction ``vox [1, 1, r, r, r]``
     puts anything in, refined even where the implicit field's coarse samples miss a thin part
@@ -593,22 +617,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
     # bar-stool legs with one leg short of the seat beat the melted tangle that touched it
     # (chair_0000 of the demo).
     held: list[Suggestion] = []
-    # A fallback on the wrong side of the assembly (arms under a seat) is the worst fault of
-    # all: meshed only after every other, if still too few.
-    wrong_side: list[tuple[int, int]] = []
-
-    def meshing_order() -> Iterator[tuple[int, int] | None]:
-        for rank, i in label_spread_order(ranking, plausible, names, suggestions, n):
-            if rank >= plausible:
-                yield None  # the held parts' turn
-            if rank >= passing and scores.misordered[i]:
-                wrong_side.append((rank, i))
-                continue
-            yield rank, i
-        yield None
-        yield from wrong_side
-
-    for item in meshing_order():
+    for item in meshing_order(ranking, plausible, passing, scores.misordered, names,
+                              suggestions, n):
         if len(suggestions) == n:
             break
         if item is None:

@@ -102,6 +102,15 @@ class SynthesizedShape:
         return [p.label for p in self.parts[1:]
                 if left_off(p.scores.get("gap_voxels", 0.0), p.scores.get("detached_pieces", 0))]
 
+    def parts_unlike(self) -> list[str]:
+        """Labels of the added parts the bundle's part bank found like no real part of their
+        label (a round shows one only when no other candidate passes)."""
+        return [p.label for p in self.parts[1:] if not p.scores.get("plausible", True)]
+
+    def faulty(self) -> bool:
+        """A part off the rest or like no real part: what ``synthesize`` grows again."""
+        return bool(self.parts_off() or self.parts_unlike())
+
 
 class Session:
     """Loads one category's weights once; every call is deterministic for its seed."""
@@ -237,10 +246,11 @@ class Session:
         shape.
 
         With ``branching`` 1, a shape that ends with a part off the rest
-        (``SynthesizedShape.parts_off``), or whose growth fails, is grown again from a seed
+        (``SynthesizedShape.parts_off``) or like no real part (``parts_unlike``), or whose
+        growth fails, is grown again from a seed
         derived from ``seed`` (another initial part, label plan and rounds), up to
         ``retries`` times: the first whole one is kept, else the first that grew (a regrowth
-        stops at its first part off, so it costs only the rounds up to it); if every growth
+        stops at its first such part, so it costs only the rounds up to it); if every growth
         fails, the first error is raised.
         Some initial parts leave a PSN no attached candidate at all (every legs latent for a
         high, wide seat decodes to broken legs under it), so neither re-ranking within the
@@ -252,7 +262,7 @@ class Session:
         first, first_error = None, None
         for attempt in range(retries + 1 if branching == 1 else 1):
             try:
-                # Once a whole shape is all a regrowth can add, it stops at its first part off.
+                # Once a whole shape is all a regrowth can add, it stops at its first fault.
                 got = self._grow(iterations, branching, seed, model, start_label, resolution,
                                  attempt, give_up=first is not None)
             except AssemblyError as exc:  # a growth that fails loses nothing: try the next
@@ -260,7 +270,7 @@ class Session:
                 continue
             if got is None:
                 continue
-            if not got[0].parts_off():
+            if not got[0].faulty():
                 return got
             first = first or got
         if first is None:
@@ -272,7 +282,7 @@ class Session:
               ) -> list[SynthesizedShape] | None:
         """``synthesize``'s growth; ``attempt`` > 0 grows from a seed derived from ``seed``
         (attempt 0 is the seed itself, so shapes that grow whole do not change). ``give_up``:
-        None as soon as an added part is off the rest."""
+        None as soon as an added part is off the rest or like no real part."""
         if attempt:
             seed = int(np.random.SeedSequence([seed, 7, attempt]).generate_state(1)[0])
         start = self.initial_parts(1, seed, start_label or self.labels[0],
@@ -309,6 +319,6 @@ class Session:
                 for b, sug in enumerate(new):
                     grown.append(SynthesizedShape(leaf.parts + [sug], leaf.path + (b,), attempt))
             leaves = grown
-            if give_up and any(leaf.parts_off() for leaf in leaves):
+            if give_up and any(leaf.faulty() for leaf in leaves):
                 return None
         return leaves
