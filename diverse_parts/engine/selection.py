@@ -181,9 +181,9 @@ def select_diverse(latents: np.ndarray, n: int, scores: CandidateScores, cfg: Fi
     # Passing parts like some real part first; farthest-point picks extremes, and without the
     # tier it reached the melted ones as soon as the first pick was held back.
     farthest([i for i in range(m) if ok[i] and not implausible[i]])
-    stats.implausible = -len(chosen)
+    like_real = len(chosen)
     farthest([i for i in range(m) if ok[i] and implausible[i]])
-    stats.implausible += len(chosen)
+    stats.implausible = len(chosen) - like_real
     stats.duplicate = len(dup)
     stats.kept = len(chosen)
     if len(chosen) < n:
