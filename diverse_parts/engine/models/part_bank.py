@@ -1,8 +1,10 @@
 """The codes of the training split's real parts, per label: how far is a candidate from any?
 
-A PSN can draw a latent that no real part is near (session 27's h = 16 cIMLE draws half its
-chair legs farther from every real legs code than 95 % of the test legs are); such a code
-decodes to a melted part that still touches the assembly and passes every placement rule.
+A PSN can draw a latent whose part is like no real one: session 27's h = 16 cIMLE decodes a
+quarter of its chair legs to shapes farther from every real legs part than 95 % of the test
+legs are, some of them melted tangles that still touch the assembly and pass every placement
+rule. The bank holds codes of what parts decode to (``pipeline.reconstruction_code``: the
+voxel reconstruction, encoded again), so it judges the shape, not the raw draw.
 Selection ranks the candidates this bank calls implausible after the plausible ones
 (``selection.select_diverse``), so they are shown only when too few others pass.
 
