@@ -17,6 +17,7 @@ import torch
 
 from diverse_parts.engine import weights
 from diverse_parts.engine.models.part_bank import PERCENTILE, PartCodeBank
+from diverse_parts.engine.pipeline import reconstruction_code
 
 from .train_pcn import PartData, _get, _update_metrics
 from .train_refiner import reconstructions
@@ -27,7 +28,7 @@ def reconstruction_codes(ae, data: PartData, idx: np.ndarray, device: str = "cpu
                          bs: int = 64) -> np.ndarray:
     """Codes of parts ``idx`` as a candidate's are taken: encode, decode, encode again."""
     recs = reconstructions(ae, data, idx, device, bs)
-    return torch.cat([ae.encode(recs[a:a + bs].float().to(device)).cpu()
+    return torch.cat([reconstruction_code(ae, recs[a:a + bs].float().to(device)).cpu()
                       for a in range(0, len(idx), bs)]).numpy()
 
 

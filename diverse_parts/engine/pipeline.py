@@ -493,17 +493,19 @@ def candidate_scores(models: Models, cond: Condition, filters: FilterConfig, lab
     scores.misordered = misordered(names, t[:, 2].numpy(), cond.present_heights,
                                    models.label_above)
     if models.part_bank is not None and vox is not None:
-        scores.implausible = ~models.part_bank.plausible(reconstruction_code(models, vox), labels)
+        codes = reconstruction_code(models.autoencoder, vox)
+        scores.implausible = ~models.part_bank.plausible(codes, labels)
     return scores
 
 
 @torch.no_grad()
-def reconstruction_code(models: Models, vox: torch.Tensor) -> torch.Tensor:
+def reconstruction_code(autoencoder: torch.nn.Module, vox: torch.Tensor) -> torch.Tensor:
     """The code of what a candidate decodes to (its voxel reconstruction ``vox``, encoded
     again): the part bank judges the shape the artist would see, not the raw draw. A draw from a
     Gaussian prior lies far from every real code even when it decodes to a clean seat; a melted
-    draw's reconstruction encodes far from every real part."""
-    return models.autoencoder.encode(vox).clamp(0.0, 1.0)
+    draw's reconstruction encodes far from every real part. The bank stage
+    (weights_tools.train_bank) takes the real parts' codes through this same function."""
+    return autoencoder.encode(vox).clamp(0.0, 1.0)
 
 
 def placed_fine(vox: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> np.ndarray:

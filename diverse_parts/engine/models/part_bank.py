@@ -80,9 +80,10 @@ class PartCodeBank(nn.Module):
             held_labels: np.ndarray, names: tuple[str, ...],
             percentile: float = PERCENTILE, floor: float = FLOOR) -> "PartCodeBank":
         """A bank of ``codes`` (the training split's parts); each label's threshold is the
-        ``percentile`` of its held-out parts' distances to the bank, at least ``floor``. A label with fewer than 5
-        held-out parts takes its bank codes' leave-one-out distances instead; one with fewer
-        than 5 codes in all gets 1.0 (the latents lie in [0, 1]: everything passes)."""
+        ``percentile`` of its held-out parts' distances to the bank, at least ``floor``. A label
+        with fewer than 5 held-out parts takes its bank codes' leave-one-out distances instead;
+        one with fewer than 5 codes in all gets 1.0 (the latents lie in [0, 1]: everything
+        passes)."""
         quantised = np.clip(np.rint(np.asarray(codes, np.float64) * 255), 0, 255).astype(np.uint8)
         codes = quantised.astype(np.float32) / 255.0  # as saved and loaded
         labels = np.asarray(labels, np.int64)
