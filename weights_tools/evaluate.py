@@ -348,27 +348,49 @@ class Synthesized(NamedTuple):
     points: np.ndarray      # [SURFACE_POINTS, 3], normalised
     off: list[str]          # labels of the added parts left off the rest
     attempt: int = 0        # > 0: grown again after a growth with a part off
+    unlike: tuple[str, ...] = ()  # labels of the added parts like no real part (part bank)
+
+
+SYNTH_STARTS = ("prior", "train")
+
+
+def synthesis_start(session, ds, k: int, start: str):
+    """The k-th synthesis's initial part: None (``synthesize`` draws it from the latent prior,
+    the paper's loop) or, with ``start`` "train", the first-label part (seat, body) of a
+    training shape drawn with seed k, at its true placement. Growing from real parts takes the
+    prior out of the figures, so the gap between the two runs is the prior's share."""
+    if start == "prior":
+        return None
+    if start != "train":
+        raise ValueError(f"unknown synthesis start {start!r}; expected one of {SYNTH_STARTS}")
+    sh = int(np.random.default_rng([k, 11]).choice(ds.train_shapes))
+    p = initial_part(ds, sh)
+    v, f = ds.part_mesh(p)
+    return session.as_start(PartMesh(v, f, label=ds.label_name(p)), float(ds.scale[p]),
+                            np.asarray(ds.translation[p], np.float64))
 
 
 def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
-                 ranks: Sequence[int] | None = None, offset: int = 0, retries: int = 0
-                 ) -> list[Synthesized | None]:
+                 ranks: Sequence[int] | None = None, offset: int = 0, retries: int = 0,
+                 start: str = "prior") -> list[Synthesized | None]:
     """Synthesized shapes (None where synthesis failed); the k-th has the k-th test shape's
     part count and seed k + ``offset`` (``ranks``, default 0..). ``retries``: the add-on's
     regrowth of a shape left with a part off (``Session.synthesize``); 0, the default, is the
-    paper's loop, each shape grown once."""
+    paper's loop, each shape grown once. ``start``: where initial parts come from
+    (``synthesis_start``)."""
     out: list[Synthesized | None] = []
     for k, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
         k = int(k) + int(offset)
         n_parts = len(ds.parts_of_shape(int(sh)))
         try:
             leaf = session.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn,
-                                      retries=retries)[0]
+                                      retries=retries,
+                                      start=synthesis_start(session, ds, k, start))[0]
         except AssemblyError:
             out.append(None)
             continue
         out.append(Synthesized(shape_points([(s.verts, s.faces) for s in leaf.parts], seed=k),
-                               leaf.parts_off(), leaf.attempt))
+                               leaf.parts_off(), leaf.attempt, tuple(leaf.parts_unlike())))
     return out
 
 
@@ -379,12 +401,15 @@ def stack_synthesized(sets: list[Synthesized | None]) -> tuple[np.ndarray, int]:
 
 
 def parts_off(sets: list[Synthesized | None]) -> dict:
-    """How many synthesized shapes have a part off the rest, those parts by label, and how many
-    were grown again (``Session.synthesize``'s retries)."""
+    """How many synthesized shapes have a part off the rest, those parts by label, how many
+    were grown again (``Session.synthesize``'s retries), and how many have a part like no real
+    one (the part bank's test; ``unlike_by_label``)."""
     ok = [x for x in sets if x is not None]
     return {"shapes": sum(1 for x in ok if x.off), "of": len(ok),
             "by_label": dict(sorted(Counter(l for x in ok for l in x.off).items())),
-            "regrown": sum(1 for x in ok if x.attempt)}
+            "regrown": sum(1 for x in ok if x.attempt),
+            "unlike_shapes": sum(1 for x in ok if x.unlike),
+            "unlike_by_label": dict(sorted(Counter(l for x in ok for l in x.unlike).items()))}
 
 
 def synth_retrieval(retr: B.Retrieval, ds, shapes: np.ndarray) -> np.ndarray:
@@ -697,9 +722,11 @@ def _worker_rounds(psn: str, ranks: list[int], shapes: list[int], bank: PartBank
 
 
 def _worker_synth(psn: str, ranks: list[int], shapes: list[int], offset: int = 0,
-                  retries: int = 0) -> tuple[list[Synthesized | None], float]:
+                  retries: int = 0, start: str = "prior"
+                  ) -> tuple[list[Synthesized | None], float]:
     w, t0 = _WORKER, time.perf_counter()
-    out = synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks, offset, retries)
+    out = synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks, offset, retries,
+                       start)
     return out, time.perf_counter() - t0
 
 
@@ -757,12 +784,12 @@ class Workers:
     def rounds(self, psn: str, shapes: np.ndarray, bank: PartBank) -> Pending:
         return self._submit(_worker_rounds, psn_rounds, psn, shapes, bank)
 
-    def synth(self, psn: str, shapes: np.ndarray, offset: int = 0, retries: int = 0
-              ) -> Pending:
+    def synth(self, psn: str, shapes: np.ndarray, offset: int = 0, retries: int = 0,
+              start: str = "prior") -> Pending:
         return self._submit(_worker_synth,
-                            lambda se, ds, sh, p, off, rt: synth_shapes(se, ds, sh, p, offset=off,
-                                                                        retries=rt),
-                            psn, shapes, offset, retries)
+                            lambda se, ds, sh, p, off, rt, sr: synth_shapes(
+                                se, ds, sh, p, offset=off, retries=rt, start=sr),
+                            psn, shapes, offset, retries, start)
 
     def close(self) -> None:
         if self.pool is not None:
@@ -821,7 +848,8 @@ def run(args) -> dict:
                     "command": command_line(args)}
     result["rules"] = {"max_overlap": MAX_OVERLAP, "box_tolerance": BOX_TOLERANCE,
                        "misplaced_translation": MISPLACED_T, "misplaced_scale": MISPLACED_S,
-                       "synthesis_retries": int(getattr(args, "synthesis_retries", 0))}
+                       "synthesis_retries": int(getattr(args, "synthesis_retries", 0)),
+                       "synthesis_start": getattr(args, "synthesis_start", "prior")}
     st = RunState(args, ds, session, psns, ds.test_shapes[:n], result, {})
     sections = set(args.sections.split(","))
     if "synthesis" in sections:
@@ -840,7 +868,7 @@ def run(args) -> dict:
             # Every PSN job is queued first, syntheses before rounds: this process scores the
             # syntheses (and plays the baselines) while the workers go on with the rounds.
             syn_jobs = {psn: [st.workers.synth(psn, st.shapes, SEED_STRIDE * j,
-                                               args.synthesis_retries)
+                                               args.synthesis_retries, args.synthesis_start)
                               for j in range(args.synthesis_seeds)]
                         for psn in psns} if "synthesis" in sections else {}
             div_jobs = {}
@@ -1025,6 +1053,8 @@ def command_line(args) -> str:
         parts.append(f"--synthesis-seeds {args.synthesis_seeds}")
     if getattr(args, "synthesis_retries", 0):
         parts.append(f"--synthesis-retries {args.synthesis_retries}")
+    if getattr(args, "synthesis_start", "prior") != "prior":
+        parts.append(f"--synthesis-start {args.synthesis_start}")
     if getattr(args, "merge_into", None):
         parts.append(f"--merge-into {args.merge_into}")
     if args.train_baselines:
@@ -1072,6 +1102,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    help="grow a synthesized shape again, up to R times, while a part is left "
                    "off the rest, as the add-on's generate does (default 0: the paper's loop, "
                    "every shape grown once, which the tables report)")
+    p.add_argument("--synthesis-start", choices=SYNTH_STARTS, default="prior",
+                   help="where synthesized shapes' initial parts come from: drawn from the "
+                   "latent prior (default, the paper's loop) or a training shape's first part "
+                   "at its true placement (takes the prior out of the figures)")
     p.add_argument("--merge-into", metavar="FULL.json",
                    help="with --synthesis-seeds: merge this run's seed spreads (and the training "
                    "set's draws) into a full evaluation's JSON, rewrite it, and with --report "

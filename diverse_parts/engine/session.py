@@ -198,6 +198,15 @@ class Session:
 
     # -- starting parts and batch synthesis ------------------------------------------------
 
+    def as_start(self, part: PartMesh, scale: float, translation: Sequence[float]
+                 ) -> Suggestion:
+        """An existing part (shape frame, placed at ``scale``, ``translation``) as a
+        ``synthesize`` start: its code and label (the part's own, else the classifier's)."""
+        z, label = self._encode_part(part)
+        return Suggestion(np.asarray(part.verts, dtype=np.float64), np.asarray(part.faces),
+                          label, 1.0, z, float(scale),
+                          np.asarray(translation, dtype=np.float64))
+
     @torch.no_grad()
     def initial_parts(self, n: int = 4, seed: int = 0, label: str | None = None,
                       frame: Frame | None = None, resolution: int = 64,
@@ -232,7 +241,8 @@ class Session:
 
     def synthesize(self, iterations: int = 3, branching: int = 1, seed: int = 0,
                    model: str = "cimle", start_label: str | None = None,
-                   resolution: int = 64, retries: int = 2) -> list[SynthesizedShape]:
+                   resolution: int = 64, retries: int = 2, start: Suggestion | None = None
+                   ) -> list[SynthesizedShape]:
         """The paper's iterative loop with automated selection: one initial part, then
         ``iterations`` rounds; each shape so far grows into ``branching`` shapes per round
         (suggestions drawn farthest-point, so branches differ).
@@ -254,7 +264,10 @@ class Session:
         fails, the first error is raised.
         Some initial parts leave a PSN no attached candidate at all (every legs latent for a
         high, wide seat decodes to broken legs under it), so neither re-ranking within the
-        round nor other picks in the rounds from that part mend them."""
+        round nor other picks in the rounds from that part mend them.
+
+        ``start``: grow from this part (in the shape frame, e.g. a real part at its true
+        placement) instead of one drawn from the latent prior; every regrowth keeps it."""
         if iterations < 0 or branching < 1:
             raise AssemblyError("iterations must be >= 0 and branching >= 1")
         if retries < 0:
@@ -264,7 +277,7 @@ class Session:
             try:
                 # Once a whole shape is all a regrowth can add, it stops at its first fault.
                 got = self._grow(iterations, branching, seed, model, start_label, resolution,
-                                 attempt, give_up=first is not None)
+                                 attempt, give_up=first is not None, start=start)
             except AssemblyError as exc:  # a growth that fails loses nothing: try the next
                 first_error = first_error or exc
                 continue
@@ -278,15 +291,16 @@ class Session:
         return first
 
     def _grow(self, iterations: int, branching: int, seed: int, model: str,
-              start_label: str | None, resolution: int, attempt: int, give_up: bool = False
-              ) -> list[SynthesizedShape] | None:
+              start_label: str | None, resolution: int, attempt: int, give_up: bool = False,
+              start: Suggestion | None = None) -> list[SynthesizedShape] | None:
         """``synthesize``'s growth; ``attempt`` > 0 grows from a seed derived from ``seed``
         (attempt 0 is the seed itself, so shapes that grow whole do not change). ``give_up``:
         None as soon as an added part is off the rest or like no real part."""
         if attempt:
             seed = int(np.random.SeedSequence([seed, 7, attempt]).generate_state(1)[0])
-        start = self.initial_parts(1, seed, start_label or self.labels[0],
-                                   resolution=resolution)[0]
+        if start is None:
+            start = self.initial_parts(1, seed, start_label or self.labels[0],
+                                       resolution=resolution)[0]
         freq = label_plan.frequency_of(self.manifest)
         plan = None if freq is None else label_plan.label_set(
             start.label, 1 + iterations, freq, np.random.default_rng([seed, 1]))
