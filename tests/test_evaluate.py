@@ -137,10 +137,11 @@ def test_parts_off_counts_shapes_and_labels_left_off():
     assert left_off(1.5, 0)
     assert left_off(0.0, 2)
     pts = np.zeros((E.SURFACE_POINTS, 3))
-    sets = [E.Synthesized(pts, ["legs"], 2), None, E.Synthesized(pts, [], 1),
-            E.Synthesized(pts, ["legs", "back"])]
+    sets = [E.Synthesized(pts, ["legs"], 2), None, E.Synthesized(pts, [], 1, ("arms",)),
+            E.Synthesized(pts, ["legs", "back"], 0, ("arms", "back"))]
     assert E.parts_off(sets) == {"shapes": 2, "of": 3, "by_label": {"back": 1, "legs": 2},
-                                 "regrown": 2}
+                                 "regrown": 2, "unlike_shapes": 2,
+                                 "unlike_by_label": {"arms": 2, "back": 1}}
     gen, failed = E.stack_synthesized(sets)
     assert gen.shape == (3, E.SURFACE_POINTS, 3) and failed == 1
 
@@ -358,6 +359,7 @@ def test_cli_on_three_shapes(tmp_path):
     report = R.render_section("chair", r["details"])
     assert (f"| cimle | {row['failed']} | {row['parts_off']['regrown']} | "
             f"{row['parts_off']['shapes']} / {row['parts_off']['of']} |") in report
+    assert f"| {row['parts_off']['unlike_shapes']} / {row['parts_off']['of']} |" in report
     assert r["details"]["rules"]["synthesis_retries"] == 1
     assert "`--synthesis-retries 1`" in report and "--synthesis-retries 1" in r["details"]["command"]
     mm = r["details"]["models"]
@@ -513,3 +515,25 @@ def test_the_baseline_budget_counts_cpu_time_not_waiting(ds):
     c0 = B.cpu_clock()
     x = sum(i * i for i in range(3_000_000))  # pure Python: one thread busy
     assert x > 0 and B.cpu_clock() - c0 > 0.0
+
+
+def test_synthesis_can_start_from_a_real_training_part(ds):
+    """``--synthesis-start train``: the k-th shape grows from the seat of a training shape drawn
+    with seed k, kept as it is (verts, placement) while the PSN adds the rest."""
+    session = E.open_session("chair", WEIGHTS)
+    assert E.synthesis_start(session, ds, 0, "prior") is None
+    with pytest.raises(ValueError, match="unknown synthesis start"):
+        E.synthesis_start(session, ds, 0, "test")
+    a, b = (E.synthesis_start(session, ds, 5, "train") for _ in range(2))
+    assert np.array_equal(a.verts, b.verts) and a.label == "seat"
+    seats = [E.initial_part(ds, int(sh)) for sh in ds.train_shapes]
+    assert any(np.allclose(a.verts, ds.part_mesh(p)[0]) and a.scale == float(ds.scale[p])
+               for p in seats)
+    assert a.latent.shape == (session.prior.config.latent_dim,)
+    its = len(ds.parts_of_shape(int(ds.test_shapes[0]))) - 1  # what synth_shapes grows
+    leaf = session.synthesize(iterations=its, seed=5, model="cimle", retries=0, start=a)[0]
+    assert leaf.parts[0] is a and len(leaf.parts) == its + 1
+    assert {"back", "legs"} <= {p.label for p in leaf.parts[1:]}
+    got = E.synth_shapes(session, ds, ds.test_shapes[:1], "cimle", ranks=[5], start="train")[0]
+    assert np.allclose(got.points, E.shape_points([(p.verts, p.faces) for p in leaf.parts],
+                                                  seed=5))

@@ -234,14 +234,23 @@ def render_section(category: str, r: dict) -> str:
                      f"rounds; at most {retries} more; the first whole growth is kept, else the "
                      "first growth)." if retries else
                      "Every shape grown once, as in the paper (the add-on's generate grows a "
-                     "shape with a part off again: `--synthesis-retries 2`)."), "",
-                  "| method | failed | regrown | shapes with a part off | parts off, by label |",
-                  "|---|---|---|---|---|"]
+                     "shape with a part off again: `--synthesis-retries 2`)."),
+                  "Unlike any real part: an added part farther from every training part of its "
+                  "label than the bundle's part bank allows (a round shows one only when no "
+                  "other candidate passes).", "",
+                  "| method | failed | regrown | shapes with a part off | parts off, by label "
+                  "| shapes with a part unlike any real one | unlike, by label |",
+                  "|---|---|---|---|---|---|---|"]
             for k, v in off.items():
                 po = v["parts_off"]
                 labels = ", ".join(f"{n} {c}" for n, c in po["by_label"].items()) or "-"
+                unlike = ", ".join(f"{n} {c}" for n, c in
+                                   po.get("unlike_by_label", {}).items()) or "-"
+                n_unlike = (f"{po['unlike_shapes']} / {po['of']}" if "unlike_shapes" in po
+                            else "-")  # JSONs from before the count
                 L.append(f"| {k} | {v.get('failed', 0)} | {_f(po.get('regrown'), 'd')} | "
-                         f"{po['shapes']} / {po['of']} | {labels} |")
+                         f"{po['shapes']} / {po['of']} | {labels} | {n_unlike} | "
+                         f"{unlike if 'unlike_shapes' in po else '-'} |")
         spread = {k: v["seeds"] for k, v in syn.items() if "seeds" in v}
         if spread:
             k0 = next(iter(spread.values()))
