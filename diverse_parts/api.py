@@ -347,6 +347,14 @@ def suggest(objects: Sequence[bpy.types.Object], n: int = 4, model: str = "cimle
     return dp_scene.suggestion_objects(scene)
 
 
+def caveats(suggestion_obj: bpy.types.Object) -> list[str]:
+    """Why a shown suggestion may look wrong ("off the assembly", "unlike any real legs"...):
+    a round shows such a part only when too few passed every check. Empty for the others."""
+    if not dp_scene.is_suggestion(suggestion_obj):
+        raise DiversePartsError(f"{suggestion_obj.name!r} is not a Diverse Parts suggestion")
+    return list(dp_scene.suggestion_info(suggestion_obj).get("caveats") or [])
+
+
 def adopt(suggestion_obj: bpy.types.Object) -> bpy.types.Object:
     """Move a suggestion into the assembly at its true place (the add-on's Adopt operator);
     the other suggestions are removed. Returns the adopted object (renamed to its label)."""

@@ -162,11 +162,14 @@ def test_api_suggest_and_adopt(runs):
     sugs = api.suggest([seat], n=2, seed=0, category="chair")
     assert 1 <= len(sugs) <= 2 and all(s.name in bpy.data.collections["DP Suggestions"].objects
                                        for s in sugs)
+    assert all(isinstance(api.caveats(s), list) for s in sugs)
     adopted = api.adopt(sugs[0])
     assert adopted.name in bpy.data.collections["DP Assembly"].objects
     assert adopted["dp_label"] == adopted.name.split(".")[0]
     with pytest.raises(api.DiversePartsError, match="not a Diverse Parts suggestion"):
         api.adopt(seat)
+    with pytest.raises(api.DiversePartsError, match="not a Diverse Parts suggestion"):
+        api.caveats(seat)
 
 
 def _fails(argv, capsys) -> str:

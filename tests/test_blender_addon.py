@@ -215,6 +215,40 @@ def test_a_part_type_the_model_never_offers_is_reported(addon):
     assert bpy.data.collections.get(dp_scene.ASSEMBLY) is None
 
 
+@needs_shipped
+def test_a_suggestion_shown_though_it_failed_a_check_says_why(addon, capfd):
+    """Asked for 8 arms for a bare seat (seed 0), the shipped chair cIMLE finds 4 that pass
+    every check; the round fills the other slots with the least bad of the rest, and each of
+    those says why (its properties, the list row, the step's warning), the others nothing."""
+    from diverse_parts.blender.operators import caveat_note
+
+    settings = addon.diverse_parts
+    settings.category, settings.model, settings.count = "chair", "cimle", 8
+    settings.part_type, settings.seed = "arms", 0
+    _select(_box("Seat", size=(0.9, 0.84, 0.14)))
+    capfd.readouterr()
+    assert bpy.ops.diverse_parts.suggest() == {"FINISHED"}
+    out = capfd.readouterr()
+    shown = _suggestions()
+    cav = [dp_scene.suggestion_info(o)["caveats"] for o in shown]
+    assert len(shown) == 8 and all(isinstance(c, list) for c in cav)
+    flagged = [o.name for o, c in zip(shown, cav) if c]
+    assert 0 < len(flagged) < 8
+    assert all(any(w in r for w in ("off the assembly", "inside the assembly", "unlike any",
+                                    "wrong side", "much like"))
+               for c in cav for r in c)
+    from diverse_parts import api
+
+    assert [api.caveats(o) for o in shown] == cav
+    note = caveat_note(shown)
+    assert note.startswith(f"{len(flagged)} of 8 suggestions may look wrong")
+    assert all(name in note for name in flagged)
+    assert note in out.out + out.err  # the step's warning
+    settings.part_type, settings.count = "ANY", 3  # a round whose parts all pass: no marks
+    assert bpy.ops.diverse_parts.reroll() == {"FINISHED"}
+    assert caveat_note(_suggestions()) is None
+
+
 def test_replacing_the_only_part_is_reported(addon):
     seat = _box("Seat")
     _select(seat)

@@ -195,3 +195,28 @@ def test_a_misordered_candidate_is_shown_only_when_nothing_else_is_left():
     sc.overlap = np.array([0.0, 0.9, 0.0, 0.0])
     chosen, stats = select_diverse(z, 3, sc, FilterConfig())
     assert chosen[0] == 2 and chosen[1] == 1 and chosen[2] in (0, 3) and stats.fallback == 2
+
+
+def test_a_suggestion_says_why_it_may_look_wrong():
+    """``Suggestion.caveats``: one phrase per failed check, from the scores a round records;
+    nothing for a part that passed, nor for an initial part (no scores)."""
+    from diverse_parts.engine.pipeline import Suggestion
+
+    def sug(**scores):
+        return Suggestion(np.zeros((3, 3)), np.zeros((1, 3), int), "legs", 1.0, np.zeros(4),
+                          1.0, np.zeros(3), scores)
+
+    ok = dict(overlap=0.05, overlap_limit=0.15, contact=True, misordered=False, gap_voxels=1.0,
+              detached_pieces=0, passed=True, wanted=True, plausible=True)
+    assert sug().caveats() == [] and sug(**ok).caveats() == []
+    assert sug(**{**ok, "plausible": False}).caveats() == ["unlike any real legs"]
+    assert sug(**{**ok, "gap_voxels": 2.5}).caveats() == ["off the assembly"]
+    assert sug(**{**ok, "detached_pieces": 1}).caveats() == ["off the assembly"]
+    assert sug(**{**ok, "overlap": 0.23, "passed": False}).caveats() == ["23 % inside the assembly"]
+    assert sug(**{**ok, "misordered": True, "passed": False}).caveats() == [
+        "on the wrong side of the assembly"]
+    assert sug(**{**ok, "wanted": False, "passed": False}).caveats() == [
+        "the assembly already has its legs"]
+    assert sug(**{**ok, "passed": False}).caveats() == ["much like another suggestion"]
+    # touched only once snapped onto the assembly: shown as a fallback, but nothing is wrong
+    assert sug(**{**ok, "passed": False, "contact": False}).caveats() == []

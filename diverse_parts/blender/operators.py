@@ -166,7 +166,22 @@ class _EngineOperator:
         seed = getattr(self, "_seed", None)
         if seed is not None:  # show the seed used, so the round can be reproduced
             context.scene.diverse_parts.seed = seed
+        note = caveat_note(dp_scene.suggestion_objects(context.scene))
+        if note:
+            self.report({"WARNING"}, note)
         return {"FINISHED"}
+
+
+def caveat_note(objs: list[bpy.types.Object]) -> str | None:
+    """One line naming the shown suggestions that failed a check (``Suggestion.caveats``),
+    e.g. "1 of 4 suggestions may look wrong: DP legs 3 (off the assembly)"; None if none."""
+    flagged = [(o.name, dp_scene.suggestion_info(o).get("caveats") or []) for o in objs]
+    flagged = [(name, c) for name, c in flagged if c]
+    if not flagged:
+        return None
+    k, n = len(flagged), len(objs)
+    return (f"{k} of {n} suggestion{'s' if n != 1 else ''} may look wrong (too few passed "
+            f"every check): " + "; ".join(f"{name} ({', '.join(c)})" for name, c in flagged))
 
 
 def _redraw_panels(context: bpy.types.Context) -> None:

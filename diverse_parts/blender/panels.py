@@ -15,9 +15,13 @@ class DP_UL_suggestions(bpy.types.UIList):
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname,
                   index=0, flt_flag=0):
         info = dp_scene.suggestion_info(item)
+        caveats = info.get("caveats") or []
         row = layout.row(align=True)
-        row.label(text=f"{index + 1}. {info['label']}", icon="MESH_DATA")
-        row.label(text=item.name)
+        # A part shown only because too few passed every check says why, so it is not adopted
+        # unseen.
+        row.label(text=f"{index + 1}. {info['label']}",
+                  icon="ERROR" if caveats else "MESH_DATA")
+        row.label(text=caveats[0] if caveats else item.name)
 
     def filter_items(self, context, data, propname):
         # The list is the suggestion collection's objects in slot order.

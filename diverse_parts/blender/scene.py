@@ -229,7 +229,7 @@ def write_suggestion_props(obj: bpy.types.Object, sug: Suggestion, round_id: str
         "round": round_id, "index": index, "label": sug.label,
         "label_prob": float(sug.label_prob), "scale": float(sug.scale),
         "translation": [float(v) for v in sug.translation],
-        "offset": [float(v) for v in offset]})
+        "offset": [float(v) for v in offset], "caveats": sug.caveats()})
     obj[PROP_LATENT] = [float(v) for v in np.asarray(sug.latent).ravel()]
     obj[PROP_LABEL] = sug.label
 

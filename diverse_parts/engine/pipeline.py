@@ -83,6 +83,27 @@ class Suggestion:
     def as_part(self) -> PartMesh:
         return PartMesh(self.verts, self.faces, self.label)
 
+    def caveats(self) -> list[str]:
+        """Why this suggestion may look wrong, in words for the artist: it was shown only
+        because too few candidates passed every check (a round fills its n slots with the least
+        bad of the rest). Empty for parts that pass, and for initial parts (no scores)."""
+        sc = self.scores
+        out = []
+        if not sc.get("plausible", True):
+            out.append(f"unlike any real {self.label}")
+        if left_off(sc.get("gap_voxels", 0.0), sc.get("detached_pieces", 0)):
+            out.append("off the assembly")
+        if sc.get("misordered"):
+            out.append("on the wrong side of the assembly")
+        if sc.get("overlap", 0.0) > sc.get("overlap_limit", 1.0):
+            out.append(f"{100 * sc['overlap']:.0f} % inside the assembly")
+        if not sc.get("wanted", True):
+            out.append(f"the assembly already has its {self.label}")
+        # Left: a near-copy of a shown part, or one that touched only once snapped (no fault).
+        if not out and not sc.get("passed", True) and sc.get("contact", True):
+            out.append("much like another suggestion")
+        return out
+
 
 @dataclass
 class Round:
@@ -584,6 +605,7 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         missing = [models.labels.index(lb) for lb in models.labels
                    if lb not in cond.present_labels]
         allowed = np.isin(labels, missing) if missing else None
+    label_ok = allowed  # before excluded near-copies are masked too
     if exclude:
         # Never hand back an excluded latent (the part being replaced): mask near-copies.
         ex = np.asarray(exclude)
@@ -645,9 +667,12 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
             label=models.labels[int(labels[i])], label_prob=float(label_prob[i]),
             latent=z[i].numpy().copy(), scale=si, translation=ti,
             scores={"overlap": float(scores.overlap[i]), "contact": bool(scores.contact[i]),
+                    "overlap_limit": float(filters.max_overlap if scores.limit is None
+                                           else scores.limit[i]),
                     "misordered": bool(scores.misordered[i]),
                     "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap),
                     "detached_pieces": int(pieces), "passed": rank < passing,
+                    "wanted": label_ok is None or bool(label_ok[i]),
                     "plausible": scores.implausible is None or not bool(scores.implausible[i])})
         if rank < plausible and left_off(gap, pieces) and len(held) < max(n, 4):
             held.append(sug)
