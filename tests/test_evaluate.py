@@ -62,6 +62,16 @@ def test_initial_part_is_first_label(ds):
         assert ds.label_name(E.initial_part(ds, s)) == "seat"
 
 
+def test_any_initial_part_is_one_of_the_shapes_drawn_per_round(ds):
+    """``--initial-part any``: a part of the shape itself, the same for the same round, and
+    over the rounds every label (the paper's figure starts from arms, legs, wings, a neck)."""
+    picks = [E.initial_part(ds, 1, "any", rank) for rank in range(40)]
+    assert set(picks) == {int(p) for p in ds.parts_of_shape(1)}  # shape 1 has arms: 4 parts
+    assert picks == [E.initial_part(ds, 1, "any", rank) for rank in range(40)]
+    with pytest.raises(ValueError, match="unknown initial part mode"):
+        E.initial_part(ds, 1, "random")
+
+
 def test_round_of_true_parts(ds, bank):
     s = int(ds.test_shapes[0])
     seat = E.initial_part(ds, s)

@@ -162,7 +162,10 @@ def render_section(category: str, r: dict) -> str:
     div = r.get("diversity")
     if div:
         L += ["### Suggestion diversity (paper Table 1)", "",
-              f"{r['n']} test initial parts (first label present), 4 suggestions each, true "
+              f"{r['n']} test initial parts ("
+              + ("any part of the shape, drawn per round: `--initial-part any`"
+                 if rules.get("initial_part") == "any" else "first label present")
+              + "), 4 suggestions each, true "
               "shape frame. ED: Euclidean distance of the 64^3 binary grids; CD (squared "
               "distances) and EMD (exact matching on 512-point seeded subsamples, mean matched "
               "distance) on occupied-voxel points rescaled into the unit sphere, x 10^2. "

@@ -129,9 +129,20 @@ def coarse(grid: np.ndarray) -> np.ndarray:
     return prepare_volume(grid, 16)[0, 0].numpy().reshape(-1)
 
 
-def initial_part(ds, shape: int) -> int:
-    """The part of ``shape`` whose label comes first in the label order (seat, body)."""
-    return min(ds.parts_of_shape(shape), key=lambda p: (int(ds.label[p]), p))
+INITIAL_PARTS = ("first", "any")
+
+
+def initial_part(ds, shape: int, mode: str = "first", rank: int = 0) -> int:
+    """The suggestion round's initial part of ``shape``: with ``mode`` "first" (the tables'),
+    the part whose label comes first in the label order (seat, body); with "any", one of its
+    parts drawn with seed ``rank``, so rounds start from every label (the paper's figure starts
+    from arms, legs, wings and a neck; its text does not say how its 100 were chosen)."""
+    parts = sorted(ds.parts_of_shape(shape), key=lambda p: (int(ds.label[p]), p))
+    if mode == "first":
+        return int(parts[0])
+    if mode != "any":
+        raise ValueError(f"unknown initial part mode {mode!r}; expected one of {INITIAL_PARTS}")
+    return int(parts[int(np.random.default_rng([int(rank), 17]).integers(len(parts)))])
 
 
 # ---- real-part bank: thresholds for the human-count stand-ins -------------------------------
@@ -285,13 +296,14 @@ def summarise_rounds(rounds: list[dict], n_sugg: int) -> dict:
 
 
 def psn_rounds(session, ds, shapes: np.ndarray, psn: str, bank: PartBank,
-               ranks: Sequence[int] | None = None) -> list[dict]:
+               ranks: Sequence[int] | None = None, initial: str = "first") -> list[dict]:
     """One scored round per shape; the round's seed is the shape's rank in the test list
-    (``ranks``, default 0..), so a round does not depend on which worker plays it."""
+    (``ranks``, default 0..), so a round does not depend on which worker plays it.
+    ``initial``: which part a round starts from (``initial_part``)."""
     rounds = []
     for rank, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
         rank = int(rank)
-        p = initial_part(ds, int(sh))
+        p = initial_part(ds, int(sh), initial, rank)
         v, f = ds.part_mesh(p)
         asm = Assembly([PartMesh(v, f, label=ds.label_name(p))], frame=Frame((0.0, 0.0, 0.0), 1.0))
         try:
@@ -305,10 +317,11 @@ def psn_rounds(session, ds, shapes: np.ndarray, psn: str, bank: PartBank,
     return rounds
 
 
-def retrieval_rounds(retr: B.Retrieval, ds, shapes: np.ndarray, bank: PartBank) -> list[dict]:
+def retrieval_rounds(retr: B.Retrieval, ds, shapes: np.ndarray, bank: PartBank,
+                     initial: str = "first") -> list[dict]:
     rounds = []
     for rank, sh in enumerate(shapes):
-        p = initial_part(ds, int(sh))
+        p = initial_part(ds, int(sh), initial, rank)
         asm = ds.placed_grids(p)
         got = retr.query(asm, N_SUGGESTIONS, exclude_labels={ds.label_name(p)})
         sugg = []
@@ -320,14 +333,15 @@ def retrieval_rounds(retr: B.Retrieval, ds, shapes: np.ndarray, bank: PartBank) 
     return rounds
 
 
-def ground_truth_rounds(ds, shapes: np.ndarray, bank: PartBank) -> list[dict]:
+def ground_truth_rounds(ds, shapes: np.ndarray, bank: PartBank, initial: str = "first"
+                        ) -> list[dict]:
     """Reference row: the other parts of each test shape at their true placement, scored like
     suggestions, counts rescaled to "out of 4" (a shape has 2-3 other parts). It calibrates the
     per-part stand-ins: real parts do not always touch the initial part (a guitar head attaches
     to the neck) nor stay under the overlap limit (wings pass through the fuselage)."""
     rounds = []
     for rank, sh in enumerate(shapes):
-        p = initial_part(ds, int(sh))
+        p = initial_part(ds, int(sh), initial, rank)
         others = [int(q) for q in ds.parts_of_shape(int(sh)) if int(q) != p][:N_SUGGESTIONS]
         sugg = []
         for q in others:
@@ -714,10 +728,10 @@ def _worker_init(category: str, weights: str, data: str, threads: int) -> None:
     _WORKER.update(ds=load_dataset(data), session=open_session(category, weights))
 
 
-def _worker_rounds(psn: str, ranks: list[int], shapes: list[int], bank: PartBank
-                   ) -> tuple[list[dict], float]:
+def _worker_rounds(psn: str, ranks: list[int], shapes: list[int], bank: PartBank,
+                   initial: str = "first") -> tuple[list[dict], float]:
     w, t0 = _WORKER, time.perf_counter()
-    out = psn_rounds(w["session"], w["ds"], np.asarray(shapes), psn, bank, ranks)
+    out = psn_rounds(w["session"], w["ds"], np.asarray(shapes), psn, bank, ranks, initial)
     return out, time.perf_counter() - t0
 
 
@@ -781,8 +795,12 @@ class Workers:
                 for c in chunks]
         return Pending(chunks, futs, len(shapes))
 
-    def rounds(self, psn: str, shapes: np.ndarray, bank: PartBank) -> Pending:
-        return self._submit(_worker_rounds, psn_rounds, psn, shapes, bank)
+    def rounds(self, psn: str, shapes: np.ndarray, bank: PartBank, initial: str = "first"
+               ) -> Pending:
+        return self._submit(_worker_rounds,
+                            lambda se, ds, sh, p, b, ini: psn_rounds(se, ds, sh, p, b,
+                                                                     initial=ini),
+                            psn, shapes, bank, initial)
 
     def synth(self, psn: str, shapes: np.ndarray, offset: int = 0, retries: int = 0,
               start: str = "prior") -> Pending:
@@ -849,7 +867,8 @@ def run(args) -> dict:
     result["rules"] = {"max_overlap": MAX_OVERLAP, "box_tolerance": BOX_TOLERANCE,
                        "misplaced_translation": MISPLACED_T, "misplaced_scale": MISPLACED_S,
                        "synthesis_retries": int(getattr(args, "synthesis_retries", 0)),
-                       "synthesis_start": getattr(args, "synthesis_start", "prior")}
+                       "synthesis_start": getattr(args, "synthesis_start", "prior"),
+                       "initial_part": getattr(args, "initial_part", "first")}
     st = RunState(args, ds, session, psns, ds.test_shapes[:n], result, {})
     sections = set(args.sections.split(","))
     if "synthesis" in sections:
@@ -878,7 +897,8 @@ def run(args) -> dict:
                 result["thresholds"] = {"vd_cd": st.bank.vd_threshold,
                                         "vq_cd": st.bank.vq_threshold}
                 st.lap("part_bank", t0)
-                div_jobs = {psn: st.workers.rounds(psn, st.shapes, st.bank) for psn in psns}
+                div_jobs = {psn: st.workers.rounds(psn, st.shapes, st.bank, args.initial_part)
+                            for psn in psns}
             t0 = time.perf_counter()
             st.retr = B.Retrieval(ds, session.models.autoencoder,
                                   max_per_shape=args.retrieval_pairs_per_shape)
@@ -913,11 +933,12 @@ def diversity_baselines(st: RunState) -> dict:
     """The diversity rows this process plays itself: part retrieval and the test parts."""
     div = {}
     t0 = time.perf_counter()
-    div["retrieval"] = summarise_rounds(retrieval_rounds(st.retr, st.ds, st.shapes, st.bank),
-                                        N_SUGGESTIONS)
+    ini = st.args.initial_part
+    div["retrieval"] = summarise_rounds(
+        retrieval_rounds(st.retr, st.ds, st.shapes, st.bank, ini), N_SUGGESTIONS)
     st.lap("diversity_retrieval", t0)
     t0 = time.perf_counter()
-    div["test_parts"] = summarise_rounds(ground_truth_rounds(st.ds, st.shapes, st.bank),
+    div["test_parts"] = summarise_rounds(ground_truth_rounds(st.ds, st.shapes, st.bank, ini),
                                          N_SUGGESTIONS)
     st.lap("diversity_test_parts", t0)
     return div
@@ -1053,6 +1074,8 @@ def command_line(args) -> str:
         parts.append(f"--synthesis-seeds {args.synthesis_seeds}")
     if getattr(args, "synthesis_retries", 0):
         parts.append(f"--synthesis-retries {args.synthesis_retries}")
+    if getattr(args, "initial_part", "first") != "first":
+        parts.append(f"--initial-part {args.initial_part}")
     if getattr(args, "synthesis_start", "prior") != "prior":
         parts.append(f"--synthesis-start {args.synthesis_start}")
     if getattr(args, "merge_into", None):
@@ -1102,6 +1125,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    help="grow a synthesized shape again, up to R times, while a part is left "
                    "off the rest, as the add-on's generate does (default 0: the paper's loop, "
                    "every shape grown once, which the tables report)")
+    p.add_argument("--initial-part", choices=INITIAL_PARTS, default="first",
+                   help="which part of each test shape a suggestion round starts from: the "
+                   "first label's (default: seat, body) or any of its parts, drawn per round")
     p.add_argument("--synthesis-start", choices=SYNTH_STARTS, default="prior",
                    help="where synthesized shapes' initial parts come from: drawn from the "
                    "latent prior (default, the paper's loop) or a training shape's first part "
