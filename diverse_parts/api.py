@@ -146,8 +146,10 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
 
     ``iterations``: rounds after the initial part (default: the category's typical part count
     minus one). Shape k depends only on (seed, k). Shapes are laid out along +X, 1.5 apart.
-    ``retries``: a shape left with a part off the rest (legs hanging under the seat) is grown
-    again from a seed derived from its own, up to this many times (0: never).
+    ``retries``: a shape left with a part off the rest (legs hanging under the seat) or like no
+    real part is grown again from a seed derived from its own, up to this many times (0:
+    never). A shape still so after them says what in its collection's "dp_faults" property
+    ("legs off the rest").
     """
     if not isinstance(count, int) or count < 1:
         raise DiversePartsError(f"count must be a positive integer, got {count!r}")
@@ -159,9 +161,11 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
     out = []
     for k in range(count):
         shape = synthesize_shape(sess, k, model, iterations, seed, resolution, retries)
+        faults = shape.faults()  # still there after the regrowths: say so on the collection
         out.append(shape_collection(
             f"{category}_{k:04d}", [(p.verts, p.faces, p.label) for p in shape.parts],
-            parent, category, layout_offset(k), seed=seed, model=model))
+            parent, category, layout_offset(k), seed=seed, model=model,
+            **({"faults": "; ".join(faults)} if faults else {})))
     return out
 
 

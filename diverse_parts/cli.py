@@ -155,8 +155,10 @@ def shape_record(out: Path, name: str, params: dict) -> dict | None:
     return None
 
 
-def write_shape_files(out: Path, name: str, coll, parts: list, params: dict) -> None:
-    """OBJ, GLB, PNG and NPZ of one shape (objects at the origin), then the record."""
+def write_shape_files(out: Path, name: str, coll, parts: list, params: dict,
+                      faults: list[str] | None = None) -> None:
+    """OBJ, GLB, PNG and NPZ of one shape (objects at the origin), then the record (with
+    ``faults``: what may look wrong, ``SynthesizedShape.faults``)."""
     import bpy
     import numpy as np
 
@@ -185,7 +187,7 @@ def write_shape_files(out: Path, name: str, coll, parts: list, params: dict) -> 
             files[f.name] = sha256(f)
             os.replace(f, out / f.name)
         rec = {"name": name, "params": params, "labels": [p[2] for p in parts],
-               "files": files}
+               "files": files, "faults": list(faults or [])}
         (tmp / f"{name}.json").write_text(json.dumps(rec, indent=1, sort_keys=True))
         os.replace(tmp / f"{name}.json", out / f"{name}.json")   # last: marks it complete
     finally:
@@ -221,22 +223,28 @@ def generate(argv: list[str]) -> int:
     scene = bpy.context.scene
     todo = [k for k in range(args.count) if k % shard_n == shard_i]
     names, sheet, made, skipped = [], [], 0, 0
+    faulty: list[str] = []  # "chair_0003 (legs off the rest)"
     for k in progress(todo, f"{args.category} shapes"):
         name = f"{args.category}_{k:04d}"
         params = {"category": args.category, "model": args.model, "seed": args.seed,
                   "k": k, "iterations": iterations, "resolution": args.resolution,
                   "retries": args.retries}
-        done = shape_record(out, name, params) is not None
-        if done:
+        rec = shape_record(out, name, params)
+        if rec is not None:
             parts, skipped = load_parts(out, name), skipped + 1
+            faults = list(rec.get("faults") or [])
         else:
             shape = api.synthesize_shape(sess, k, args.model, iterations, args.seed,
                                          args.resolution, args.retries)
             parts = [(p.verts, p.faces, p.label) for p in shape.parts]
+            faults = shape.faults()
         coll = api.shape_collection(name, parts, scene.collection, args.category,
-                                    seed=args.seed, model=args.model, index=k)
-        if not done:
-            write_shape_files(out, name, coll, parts, params)
+                                    seed=args.seed, model=args.model, index=k,
+                                    **({"faults": "; ".join(faults)} if faults else {}))
+        if faults:
+            faulty.append(f"{name} ({', '.join(faults)})")
+        if rec is None:
+            write_shape_files(out, name, coll, parts, params, faults)
             made += 1
         api.place_collection(coll, api.layout_offset(k))
         names.append(name)
@@ -251,6 +259,10 @@ def generate(argv: list[str]) -> int:
     save_blend(out / f"shapes{suffix}.blend")
     print(f"generate: {made} shapes made, {skipped} already complete; "
           f"{out / f'shapes{suffix}.blend'}, {out / f'contact{suffix}.png'}")
+    if faulty:  # what the regrowths did not mend: the artist decides (reroll the part)
+        print(f"generate: {len(faulty)} shape{'s' if len(faulty) != 1 else ''} may look wrong "
+              f"after {args.retries} regrowth{'s' if args.retries != 1 else ''}: "
+              + "; ".join(faulty))
     return 0
 
 

@@ -172,6 +172,31 @@ def test_api_suggest_and_adopt(runs):
         api.caveats(seat)
 
 
+def test_generate_says_which_shapes_may_look_wrong(tmp_path, capsys):
+    """Shape 0 of seed 20 (chair cIMLE, 3 rounds) is left with its legs off the seat when grown
+    once: generate says so in its summary, the shape's record and its collection, and a resumed
+    run says it again from the record; grown again (the default), the shape is whole."""
+    args = ["generate", "--category", "chair", "--count", "1", "--iterations", "3",
+            "--seed", "20"]
+    once = tmp_path / "once"
+    capsys.readouterr()
+    assert dp_main([*args, "--retries", "0", "--out", str(once)]) == 0
+    line = "1 shape may look wrong after 0 regrowths: chair_0000 (legs off the rest)"
+    assert line in capsys.readouterr().out
+    assert json.loads((once / "chair_0000.json").read_text())["faults"] == ["legs off the rest"]
+    bpy.ops.wm.open_mainfile(filepath=str(once / "shapes.blend"))
+    assert bpy.data.collections["chair_0000"]["dp_faults"] == "legs off the rest"
+    assert dp_main([*args, "--retries", "0", "--out", str(once)]) == 0
+    assert line in capsys.readouterr().out
+    regrown = tmp_path / "regrown"
+    assert dp_main([*args, "--out", str(regrown)]) == 0
+    assert "may look wrong" not in capsys.readouterr().out
+    assert json.loads((regrown / "chair_0000.json").read_text())["faults"] == []
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    coll = api.generate_shapes("chair", count=1, iterations=3, seed=20, retries=0)[0]
+    assert coll["dp_faults"] == "legs off the rest"
+
+
 def _fails(argv, capsys) -> str:
     assert dp_main(argv) != 0
     return capsys.readouterr().err

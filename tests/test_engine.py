@@ -125,8 +125,9 @@ def test_a_shape_left_with_a_part_off_is_grown_again(session):
     seed = shape_seed(0, 46)
     broken = session.synthesize(iterations=3, seed=seed, model="cimle", retries=0)[0]
     assert broken.attempt == 0 and broken.parts_off() == ["arms"]
+    assert broken.faults() == ["arms off the rest"] and broken.faulty()
     whole = session.synthesize(iterations=3, seed=seed, model="cimle")[0]
-    assert whole.attempt >= 1 and whole.parts_off() == []
+    assert whole.attempt >= 1 and whole.parts_off() == [] and whole.faults() == []
     assert {p.label for p in whole.parts} >= {"seat", "back", "legs"}
     assert all(p.scores["gap_voxels"] <= 1 for p in whole.parts[1:])
     with pytest.raises(AssemblyError, match="retries"):

@@ -107,9 +107,14 @@ class SynthesizedShape:
         label (a round shows one only when no other candidate passes)."""
         return [p.label for p in self.parts[1:] if not p.scores.get("plausible", True)]
 
+    def faults(self) -> list[str]:
+        """What may look wrong, in words ("legs off the rest", "back unlike any real one")."""
+        return ([f"{lb} off the rest" for lb in self.parts_off()]
+                + [f"{lb} unlike any real one" for lb in self.parts_unlike()])
+
     def faulty(self) -> bool:
         """A part off the rest or like no real part: what ``synthesize`` grows again."""
-        return bool(self.parts_off() or self.parts_unlike())
+        return bool(self.faults())
 
 
 class Session:
