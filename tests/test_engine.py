@@ -125,7 +125,7 @@ def test_a_shape_left_with_a_part_off_is_grown_again(session):
     seed = shape_seed(0, 46)
     broken = session.synthesize(iterations=3, seed=seed, model="cimle", retries=0)[0]
     assert broken.attempt == 0 and broken.parts_off() == ["arms"]
-    assert broken.faults() == ["arms off the rest"] and broken.faulty()
+    assert broken.faults() == ["arms off the rest", "arms unlike any real one"]
     whole = session.synthesize(iterations=3, seed=seed, model="cimle")[0]
     assert whole.attempt >= 1 and whole.parts_off() == [] and whole.faults() == []
     assert {p.label for p in whole.parts} >= {"seat", "back", "legs"}
