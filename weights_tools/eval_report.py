@@ -227,6 +227,8 @@ def render_section(category: str, r: dict) -> str:
         off = {k: v for k, v in syn.items() if "parts_off" in v}
         retries = int(rules.get("synthesis_retries", 0))
         if off:  # what COV cannot see: a shape whose legs hang under the seat still covers one
+            # JSONs from before the part bank's count render without its columns
+            unlike_cols = any("unlike_shapes" in v["parts_off"] for v in off.values())
             L += ["", "Parts off the rest in the table's synthesized shapes: an added part that, "
                   "after the contact snap, is more than one voxel (64^3) from the assembly or "
                   "has a piece (26-connected) touching nothing. Failed: the synthesis stopped "
@@ -237,23 +239,26 @@ def render_section(category: str, r: dict) -> str:
                      f"rounds; at most {retries} more; the first whole growth is kept, else the "
                      "first growth)." if retries else
                      "Every shape grown once, as in the paper (the add-on's generate grows a "
-                     "shape with a part off again: `--synthesis-retries 2`)."),
-                  "Unlike any real part: an added part farther from every training part of its "
-                  "label than the bundle's part bank allows (a round shows one only when no "
-                  "other candidate passes).", "",
-                  "| method | failed | regrown | shapes with a part off | parts off, by label "
-                  "| shapes with a part unlike any real one | unlike, by label |",
-                  "|---|---|---|---|---|---|---|"]
+                     "shape with a part off again: `--synthesis-retries 2`).")]
+            if unlike_cols:
+                L += ["Unlike any real part: an added part farther from every training part of "
+                      "its label than the bundle's part bank allows (a round shows one only when "
+                      "no other candidate passes)."]
+            L += ["", "| method | failed | regrown | shapes with a part off | parts off, by label |"
+                  + (" shapes with a part unlike any real one | unlike, by label |"
+                     if unlike_cols else ""),
+                  "|---|---|---|---|---|" + ("---|---|" if unlike_cols else "")]
             for k, v in off.items():
                 po = v["parts_off"]
                 labels = ", ".join(f"{n} {c}" for n, c in po["by_label"].items()) or "-"
-                unlike = ", ".join(f"{n} {c}" for n, c in
-                                   po.get("unlike_by_label", {}).items()) or "-"
-                n_unlike = (f"{po['unlike_shapes']} / {po['of']}" if "unlike_shapes" in po
-                            else "-")  # JSONs from before the count
-                L.append(f"| {k} | {v.get('failed', 0)} | {_f(po.get('regrown'), 'd')} | "
-                         f"{po['shapes']} / {po['of']} | {labels} | {n_unlike} | "
-                         f"{unlike if 'unlike_shapes' in po else '-'} |")
+                row = (f"| {k} | {v.get('failed', 0)} | {_f(po.get('regrown'), 'd')} | "
+                       f"{po['shapes']} / {po['of']} | {labels} |")
+                if unlike_cols:
+                    unlike = ", ".join(f"{n} {c}" for n, c in
+                                       po.get("unlike_by_label", {}).items()) or "-"
+                    row += (f" {po['unlike_shapes']} / {po['of']} | {unlike} |"
+                            if "unlike_shapes" in po else " - | - |")
+                L.append(row)
         spread = {k: v["seeds"] for k, v in syn.items() if "seeds" in v}
         if spread:
             k0 = next(iter(spread.values()))
