@@ -101,16 +101,19 @@ def part_object_name(shape_name: str, label: str, taken: set[str]) -> str:
 def shape_collection(name: str, parts: Iterable[tuple[np.ndarray, np.ndarray, str]],
                      parent: bpy.types.Collection, category: str,
                      offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                     **props) -> bpy.types.Collection:
+                     faults: Sequence[str] = (), **props) -> bpy.types.Collection:
     """A collection holding one mesh object per part (named by label, coloured by label).
 
     Mesh data stays in the shape's own coordinates; ``offset`` only sets the objects'
     locations (laying shapes out side by side), and is recorded as the collection's frame.
+    ``faults`` (``SynthesizedShape.faults``), if any, go into its "dp_faults" property.
     """
     coll = bpy.data.collections.new(name)
     parent.children.link(coll)
     coll[PROP_CATEGORY] = category
     coll[PROP_FRAME] = json.dumps(Frame(tuple(float(v) for v in offset), 1.0).to_dict())
+    if faults:
+        props = {**props, "faults": "; ".join(faults)}
     for key, value in props.items():
         coll[f"dp_{key}"] = value
     taken: set[str] = set()
@@ -161,11 +164,9 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
     out = []
     for k in range(count):
         shape = synthesize_shape(sess, k, model, iterations, seed, resolution, retries)
-        faults = shape.faults()  # still there after the regrowths: say so on the collection
-        out.append(shape_collection(
+        out.append(shape_collection(  # faults the regrowths left are named on it
             f"{category}_{k:04d}", [(p.verts, p.faces, p.label) for p in shape.parts],
-            parent, category, layout_offset(k), seed=seed, model=model,
-            **({"faults": "; ".join(faults)} if faults else {})))
+            parent, category, layout_offset(k), faults=shape.faults(), seed=seed, model=model))
     return out
 
 

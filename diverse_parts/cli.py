@@ -239,8 +239,7 @@ def generate(argv: list[str]) -> int:
             parts = [(p.verts, p.faces, p.label) for p in shape.parts]
             faults = shape.faults()
         coll = api.shape_collection(name, parts, scene.collection, args.category,
-                                    seed=args.seed, model=args.model, index=k,
-                                    **({"faults": "; ".join(faults)} if faults else {}))
+                                    faults=faults, seed=args.seed, model=args.model, index=k)
         if faults:
             faulty.append(f"{name} ({', '.join(faults)})")
         if rec is None:
