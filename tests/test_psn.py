@@ -250,25 +250,3 @@ def test_cddpm_guidance_widens_towards_the_unconditioned_spread(tmp_path):
     with pytest.raises(ValueError, match="cond_dropout"):
         plain.sample(y0, 2, guidance=0.5)
     assert plain.sample(y0, 2).shape == (8, 2, d)  # guidance 1, the default, needs nothing
-
-
-def test_cddpm_eta_adds_step_noise_reproducibly():
-    """``eta`` 0 (the default) samples deterministically from the initial noise; ``eta`` 1 draws
-    fresh noise at every DDIM step from the same generator, so its samples differ from eta 0's
-    yet repeat for the same seed and stay in the latent range."""
-    d = 8
-    y = torch.rand(256, d, generator=torch.Generator().manual_seed(0))
-    small = dict(SMALL["cddpm"], hidden=64, latent_dim=d, cond_dim=d)
-    m = make_psn("cddpm", make_config("cddpm", **small))
-    m.set_condition_stats(y)
-    fit(m, y, 0.1 + 0.8 * y, 10, 64, 2e-3, seed=0)
-
-    def draw(eta):
-        m.config.eta = eta
-        return m.sample(y[:4], 6, torch.Generator().manual_seed(3))
-
-    a, b = draw(0.0), draw(0.0)
-    c, e = draw(1.0), draw(1.0)
-    assert torch.equal(a, b) and torch.equal(c, e)
-    assert not torch.allclose(a, c) and float(c.min()) >= 0 and float(c.max()) <= 1
-    assert make_config("cddpm").eta == 0.0

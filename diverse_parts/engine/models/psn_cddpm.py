@@ -6,9 +6,8 @@
   schedule), the condition standardised by the buffers of PSNBase (identical at sampling).
 - An EMA copy of the denoiser is kept as a submodule, so it is saved with the weights, and it
   is what ``sample`` uses.
-- Sampling: DDIM over ``sample_steps`` evenly spaced steps, batched over all B * n suggestions;
-  deterministic (``eta`` 0, the default: the only randomness is the initial noise, drawn from
-  ``generator``), or with fresh noise at each step (``eta`` 1: the DDPM posterior's spread).
+- Sampling: deterministic DDIM (eta = 0) over ``sample_steps`` evenly spaced steps, batched over
+  all B * n suggestions; the only randomness is the initial noise, drawn from ``generator``.
 - Classifier-free guidance, optional: trained with ``cond_dropout`` > 0, the denoiser also learns
   the part distribution without its assembly (a learned null condition), and sampling blends the
   two predictions by ``guidance``: 1 is the plain conditional model, below 1 widens suggestions
@@ -37,7 +36,6 @@ class CDDPMConfig(PSNConfig):
     ema_decay: float = 0.999
     cond_dropout: float = 0.0  # > 0: also learn the unconditioned model (classifier-free guidance)
     guidance: float = 1.0      # sampling weight w: v_null + w (v_cond - v_null); needs cond_dropout
-    eta: float = 0.0           # DDIM step noise: 0 deterministic, 1 the DDPM posterior's
     lr: float = 5e-4
     epochs: int = 600
     batch_size: int = 256
@@ -189,11 +187,5 @@ class CDDPM(PSNBase):
             else:
                 # re-derive eps from the clipped x0 so the trajectory stays consistent
                 eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt().clamp_min(1e-8)
-                if c.eta > 0:  # DDIM's sigma_t (Song et al., eq. 16)
-                    sigma = c.eta * ((1 - ab_next) / (1 - ab) * (1 - ab / ab_next)).sqrt()
-                    noise = torch.randn(x.shape, generator=generator, device=x.device)
-                    x = (ab_next.sqrt() * x0 + (1 - ab_next - sigma ** 2).clamp_min(0).sqrt()
-                         * eps + sigma * noise)
-                else:
-                    x = ab_next.sqrt() * x0 + (1 - ab_next).sqrt() * eps
+                x = ab_next.sqrt() * x0 + (1 - ab_next).sqrt() * eps
         return ((x + 1) / 2).clamp(0, 1).view(b, n, c.latent_dim)
