@@ -370,6 +370,9 @@ def test_cli_on_three_shapes(tmp_path):
     assert (f"| cimle | {row['failed']} | {row['parts_off']['regrown']} | "
             f"{row['parts_off']['shapes']} / {row['parts_off']['of']} |") in report
     assert f"| {row['parts_off']['unlike_shapes']} / {row['parts_off']['of']} |" in report
+    assert "--synthesis-start train" not in report  # the paper's loop: initial parts drawn
+    r["details"]["rules"]["synthesis_start"] = "train"  # a block of real starts says so
+    assert "`--synthesis-start train`" in R.render_section("chair", r["details"])
     assert r["details"]["rules"]["synthesis_retries"] == 1
     assert "`--synthesis-retries 1`" in report and "--synthesis-retries 1" in r["details"]["command"]
     mm = r["details"]["models"]

@@ -213,7 +213,11 @@ def render_section(category: str, r: dict) -> str:
               "2 as in their code; 1-NNA on 512-point subsamples. Novelty: mean CD (x 10^3, "
               "512 points) to the nearest training shape; copies: share closer than "
               f"{r.get('copy_threshold_cd', float('nan')):.4g} (the 5th percentile of the test "
-              "shapes' own nearest-training CD, so about 5 % for held-out real shapes).", "",
+              "shapes' own nearest-training CD, so about 5 % for held-out real shapes)."
+              + (" The PSNs' shapes grow from real training parts (`--synthesis-start train`: "
+                 "a training shape's first-label part at its true placement), not from the "
+                 "latent prior: a diagnostic, not the paper's loop."
+                 if rules.get("synthesis_start") == "train" else ""), "",
               "| method | COV % | MMD x10^3 | JSD x10^2 | 1-NNA % | novelty NN x10^3 | copies % "
               "| paper COV / MMD / JSD |", "|---|---|---|---|---|---|---|---|"]
         paper = PAPER_SYNTH.get(category, {})
