@@ -120,8 +120,6 @@ def fit(model: torch.nn.Module, y: torch.Tensor, z: torch.Tensor, epochs: int, b
     g = torch.Generator().manual_seed(seed)
     if isinstance(model, PSNBase):
         model.set_condition_stats(y)
-    if hasattr(model, "set_target_stats"):  # a cDDPM that diffuses standardised codes
-        model.set_target_stats(z)
     model.train()
     n = y.shape[0]
     steps_per_epoch = max(1, math.ceil(n / batch_size))

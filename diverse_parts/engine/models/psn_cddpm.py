@@ -2,8 +2,6 @@
 
 - Data space: latents are sigmoid outputs in (0, 1); diffusion runs on x = 2 z - 1 in [-1, 1]
   (the range the cosine schedule assumes) and samples map back with z = (x + 1) / 2, clipped.
-  With ``latent_norm`` it runs on x = (z - mean) / std instead, per dimension of the training
-  codes (buffers saved with the weights), clipped to the images of 0 and 1.
 - Training: cosine schedule with T = 1000 steps, v-objective (stable at both ends of the
   schedule), the condition standardised by the buffers of PSNBase (identical at sampling).
 - An EMA copy of the denoiser is kept as a submodule, so it is saved with the weights, and it
@@ -38,9 +36,6 @@ class CDDPMConfig(PSNConfig):
     ema_decay: float = 0.999
     cond_dropout: float = 0.0  # > 0: also learn the unconditioned model (classifier-free guidance)
     guidance: float = 1.0      # sampling weight w: v_null + w (v_cond - v_null); needs cond_dropout
-    # diffuse per-dimension standardised codes instead of 2 z - 1: sigmoid codes spread far
-    # less than the unit noise, so most of the schedule would be spent where they are drowned
-    latent_norm: bool = False
     lr: float = 5e-4
     epochs: int = 600
     batch_size: int = 256
@@ -125,34 +120,6 @@ class CDDPM(PSNBase):
         # only models trained with dropout have it, so older weights load unchanged
         if config.cond_dropout > 0:
             self.null_y = nn.Parameter(torch.zeros(config.cond_dim))
-        if config.latent_norm:  # likewise: only such models have (and save) the code statistics
-            self.register_buffer("z_mean", torch.full((config.latent_dim,), 0.5))
-            self.register_buffer("z_std", torch.full((config.latent_dim,), 0.5))
-
-    @torch.no_grad()
-    def set_target_stats(self, z: torch.Tensor) -> None:
-        """Per-dimension mean/std of the training codes (floored like the condition's)."""
-        if self.config.latent_norm:
-            self.z_mean.copy_(z.mean(0))
-            self.z_std.copy_(z.std(0).clamp_min(1e-2))
-
-    def to_x(self, z: torch.Tensor) -> torch.Tensor:
-        if self.config.latent_norm:
-            return (z - self.z_mean) / self.z_std
-        return 2 * z - 1
-
-    def to_z(self, x: torch.Tensor) -> torch.Tensor:
-        if self.config.latent_norm:
-            x = x * self.z_std + self.z_mean
-        else:
-            x = (x + 1) / 2
-        return x.clamp(0, 1)
-
-    def x_bounds(self) -> tuple[torch.Tensor | float, torch.Tensor | float]:
-        """Where codes 0 and 1 lie in diffusion space: predicted x0 is clipped to them."""
-        if self.config.latent_norm:
-            return -self.z_mean / self.z_std, (1 - self.z_mean) / self.z_std
-        return -1.0, 1.0
 
     def trainable_parameters(self):
         extra = [self.null_y] if hasattr(self, "null_y") else []
@@ -170,7 +137,7 @@ class CDDPM(PSNBase):
     def loss(self, y: torch.Tensor, z: torch.Tensor, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         c = self.config
         b = y.shape[0]
-        x0 = self.to_x(z)
+        x0 = 2 * z - 1
         t = torch.randint(1, c.timesteps + 1, (b,), generator=generator, device=y.device)
         eps = torch.randn(x0.shape, generator=generator, device=y.device)
         ab = self.alpha_bar[t][:, None]
@@ -208,13 +175,12 @@ class CDDPM(PSNBase):
 
         x = torch.randn(b * n, c.latent_dim, generator=generator, device=y.device)
         steps = steps or c.sample_steps
-        lo, hi = self.x_bounds()
         ts = torch.linspace(c.timesteps, 0, steps + 1, device=y.device).round().long()
         for i in range(steps):
             t, t_next = ts[i], ts[i + 1]
             ab, ab_next = self.alpha_bar[t], self.alpha_bar[t_next]
             v = predict(x, t.expand(b * n))
-            x0 = torch.clamp(ab.sqrt() * x - (1 - ab).sqrt() * v, lo, hi)
+            x0 = (ab.sqrt() * x - (1 - ab).sqrt() * v).clamp(-1, 1)
             eps = ((1 - ab).sqrt() * x + ab.sqrt() * v)
             if t_next == 0:
                 x = x0
@@ -222,4 +188,4 @@ class CDDPM(PSNBase):
                 # re-derive eps from the clipped x0 so the trajectory stays consistent
                 eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt().clamp_min(1e-8)
                 x = ab_next.sqrt() * x0 + (1 - ab_next).sqrt() * eps
-        return self.to_z(x).view(b, n, c.latent_dim)
+        return ((x + 1) / 2).clamp(0, 1).view(b, n, c.latent_dim)
