@@ -32,6 +32,7 @@ from .extract import COARSE, extract_part_mesh
 from .meshing import MeshingError
 from .models.pcn import prepare_volume
 from .models.placement_sampler import apply_residual
+from .models.psn import sharpen_codes
 from .selection import (CandidateScores, FilterConfig, FilterStats, misordered,
                         overlap_limits, placement_scores, select_diverse)
 from .voxelize import NoVolumeError, VoxelizeError, gather_triangles, voxelize_triangles
@@ -218,7 +219,9 @@ def sample_candidates(models: Models, model: str, y: torch.Tensor, m: int,
     if model not in models.psns:
         raise AssemblyError(f"unknown suggestion model {model!r}; available: "
                             f"{', '.join(sorted(models.psns))}")
-    return models.psns[model].sample(y, m, generator)[0].clamp(0.0, 1.0)
+    psn = models.psns[model]
+    z = psn.sample(y, m, generator)[0].clamp(0.0, 1.0)
+    return sharpen_codes(z, getattr(psn.config, "sharpen", 1.0))
 
 
 @torch.no_grad()

@@ -50,6 +50,9 @@ class PSNConfig(ConfigBase):
     ref_pairs: int = 1500
     batch_size: int = 128
     weight_decay: float = 0.0
+    # sampled codes are pushed towards 0 and 1 by this factor in logit space (1: as sampled):
+    # the encoder's codes are near-binary, a PSN's samples hedge between the corners
+    sharpen: float = 1.0
 
 
 class PSNBase(nn.Module):
@@ -78,6 +81,14 @@ class PSNBase(nn.Module):
 
     def sample(self, y: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         raise NotImplementedError
+
+
+def sharpen_codes(z: torch.Tensor, k: float) -> torch.Tensor:
+    """sigmoid(k logit(z)): k > 1 moves codes towards 0 and 1, 1 leaves them as they are."""
+    if k == 1.0:
+        return z
+    z = z.clamp(1e-4, 1 - 1e-4)
+    return torch.sigmoid(k * torch.log(z / (1 - z)))
 
 
 def mlp(sizes: list[int], act: type[nn.Module] = nn.LeakyReLU, final_act: nn.Module | None = None) -> nn.Sequential:
