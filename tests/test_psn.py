@@ -250,3 +250,67 @@ def test_cddpm_guidance_widens_towards_the_unconditioned_spread(tmp_path):
     with pytest.raises(ValueError, match="cond_dropout"):
         plain.sample(y0, 2, guidance=0.5)
     assert plain.sample(y0, 2).shape == (8, 2, d)  # guidance 1, the default, needs nothing
+
+
+def test_sharpen_codes_moves_entries_to_their_own_corner():
+    from diverse_parts.engine.models.psn import sharpen_codes
+
+    z = torch.tensor([0.02, 0.3, 0.5, 0.7, 0.98])
+    assert torch.equal(sharpen_codes(z, 1.0), z)
+    s = sharpen_codes(z, 2.0)
+    # each entry keeps its side of 0.5 and moves away from it; 0.5 itself stays
+    assert torch.all((s - 0.5).sign() == (z - 0.5).sign())
+    assert torch.all((s - 0.5).abs()[[0, 1, 3, 4]] > (z - 0.5).abs()[[0, 1, 3, 4]])
+    assert abs(float(s[2]) - 0.5) < 1e-6
+    assert torch.all((sharpen_codes(z, 4.0) - 0.5).abs() >= (s - 0.5).abs())
+
+
+def test_sharpen_is_calibrated_to_the_real_codes_and_kept_without_retraining(tmp_path):
+    """A PSN trained on near-binary codes hedges the entries it cannot tell from its condition;
+    train_psn calibrates the factor that gives its samples as few entries between the corners
+    as the real codes have; the sharpen stage does the same to a saved PSN without training it
+    again, leaving its weights file as it is; a factor given with --psn-config is kept."""
+    from weights_tools.train_psn import calibrate_sharpen, mid_share, sharpen_psns
+
+    d = 16
+    g = torch.Generator().manual_seed(0)
+    y = torch.rand(512, d, generator=g)
+    # half the entries follow the condition, half are coin flips it cannot predict
+    z = torch.cat([(y[:, :8] > 0.5).float(), torch.randint(0, 2, (512, 8), generator=g).float()], 1)
+    z = 0.03 + 0.94 * z
+    m = make_psn("mdn", make_config("mdn", hidden=64, latent_dim=d, cond_dim=d, components=1))
+    fit(m, y, z, 40, 64, 3e-3, seed=0)
+    cal = calibrate_sharpen(m, y[:128], z[:128], seed=0)
+    assert cal["mid_share_real"] == 0.0 and cal["mid_share_raw"] > 0.2, cal
+    assert cal["sharpen"] > 1.5 and cal["mid_share_sharpened"] <= cal["mid_share_raw"] / 2, cal
+
+    ds = _fake_dataset()
+    w = torch.randn(32 ** 3, D, generator=torch.Generator().manual_seed(0)) / 40
+    encode = lambda v: torch.sigmoid(v.flatten(1) @ w)  # noqa: E731 - a fixed random "encoder"
+    cfgs = {"cimle": dict(SMALL["cimle"], epochs=3)}
+    res = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, configs=cfgs,
+                    classifier=False)
+    wdir = tmp_path / "weights"
+    rec = json.loads((wdir / "psn_cimle.json").read_text())
+    assert rec["config"]["sharpen"] == res["cimle"]["sharpen"] >= 1.0
+    assert 0.0 <= res["cimle"]["mid_share_sharpened"] <= res["cimle"]["mid_share_raw"]
+    assert weights.load_module(wdir, "psn_cimle").config.sharpen == res["cimle"]["sharpen"]
+    # a saved PSN from before calibration (factor 1, no shares recorded) is calibrated, not trained
+    weights.update_record(wdir, "psn_cimle", config={"sharpen": 1.0},
+                          extra={k: v for k, v in rec["extra"].items() if not k.startswith("mid")})
+    before = (wdir / "psn_cimle.safetensors").read_bytes()
+    again = sharpen_psns(tmp_path, ds, ["cimle"], encode=encode)
+    assert again["cimle"]["sharpen"] == res["cimle"]["sharpen"]
+    assert (wdir / "psn_cimle.safetensors").read_bytes() == before
+    kept = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, configs=cfgs,
+                     classifier=False)
+    assert kept["cimle"]["skipped"]  # the calibrated factor is not a changed config
+    given = {"cimle": dict(cfgs["cimle"], sharpen=3.0)}
+    fixed = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, configs=given,
+                      classifier=False)
+    assert fixed["cimle"]["skipped"] and fixed["cimle"]["sharpen"] == 3.0
+    assert weights.load_module(wdir, "psn_cimle").config.sharpen == 3.0
+    assert (wdir / "psn_cimle.safetensors").read_bytes() == before
+    with pytest.raises(FileNotFoundError, match="psn_mdn"):
+        sharpen_psns(tmp_path, ds, ["mdn"], encode=encode)
+    assert mid_share(torch.tensor([0.05, 0.5, 0.95, 0.2])) == 0.5

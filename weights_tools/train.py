@@ -29,7 +29,9 @@ STAGES = ("pcn", "refiner", "sampler", "decoder", "psn", "bank", "prior")
 # refine_placement); it leaves the autoencoder alone, so later stages need not re-run.
 # "reconstruction" (refine_reconstruction): more epochs for the PCN's voxel decoder alone; the
 # encoder, hence every latent, stays, so only the decoder stage may want a --warm-start after.
-EXTRA_STAGES = ("placement", "reconstruction")
+# "sharpen" (train_psn.sharpen_psns): calibrate saved PSNs' sharpen factor on this data without
+# training them (the psn stage calibrates what it trains).
+EXTRA_STAGES = ("placement", "reconstruction", "sharpen")
 
 
 def seed_everything(seed: int) -> None:
@@ -241,6 +243,10 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             flat.update({f"psn_{k}": v for k, v in results[stage].items()
                          if isinstance(v, dict) and k != "classifier"})
             train_pcn._update_metrics(out, "psn", flat)
+        elif stage == "sharpen":
+            from weights_tools.train_psn import sharpen_psns
+
+            results[stage] = sharpen_psns(out, ds, psn_kinds, seed)
         elif stage == "bank":
             from weights_tools.train_bank import train_bank
 

@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from diverse_parts.engine import weights
 from diverse_parts.engine.models.classifier import ClassifierConfig, LabelClassifier
-from diverse_parts.engine.models.psn import KINDS, PSNBase, make_config, make_psn
+from diverse_parts.engine.models.psn import KINDS, PSNBase, make_config, make_psn, sharpen_codes
 
 from .pairs import Pairs, _get, assembly_volumes, make_pairs, part_grids, split_shape_indices
 
@@ -201,6 +201,41 @@ def psn_metrics(model: PSNBase, y: torch.Tensor, z: torch.Tensor, k: int = EVAL_
     return out
 
 
+MID = (0.1, 0.9)  # a code dimension "between the corners" lies in this range
+
+
+def mid_share(z: torch.Tensor) -> float:
+    """Share of code entries in MID: the encoder's codes are near-binary, so few are."""
+    return float(((z > MID[0]) & (z < MID[1])).float().mean())
+
+
+@torch.no_grad()
+def calibrate_sharpen(model: PSNBase, y: torch.Tensor, z: torch.Tensor, k: int = EVAL_K,
+                      seed: int = 0, max_pairs: int = EVAL_PAIRS, batch: int = 256,
+                      iters: int = 20) -> dict:
+    """The sharpen factor (``PSNConfig.sharpen``) at which the model's samples on held-out
+    pairs have as few entries between the corners as the real codes ``z`` do.
+
+    A PSN trained on squared error hedges an entry it is unsure of towards 0.5, and such
+    entries decode to parts between the modes: thin bars melt and legs look alike. Sharpening
+    in logit space undoes the hedging without moving the sample's corner. Found by bisection
+    on [1, 8] (the share falls as the factor grows); 1 when the samples are as sharp already."""
+    model.eval()
+    g = torch.Generator().manual_seed(seed)
+    m = min(max_pairs, y.shape[0])
+    smp = torch.cat([model.sample(y[s:min(m, s + batch)], k, generator=g).clamp(0, 1)
+                     for s in range(0, m, batch)])
+    want, raw = mid_share(z), mid_share(smp)
+    lo, hi = 1.0, 8.0
+    if raw > want:
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if mid_share(sharpen_codes(smp, mid)) > want else (lo, mid)
+    factor = round(hi if raw > want else 1.0, 3)
+    return {"sharpen": factor, "mid_share_real": want, "mid_share_raw": raw,
+            "mid_share_sharpened": mid_share(sharpen_codes(smp, factor))}
+
+
 # ----------------------------------------------------------------------------- entry point
 def _split_parts(dataset, split: str) -> np.ndarray:
     ptr = np.asarray(_get(dataset, "shapes", "part_ptr"))
@@ -244,11 +279,56 @@ def _kept(wdir: Path, name: str, codes_sha: str, config: dict | None = None) -> 
         return None
     # fields the saved file lacks were added later, with their old behaviour as the default
     saved = rec.get("config", {})
-    changed = sorted(k for k in saved if k in (config or {}) and saved[k] != config[k])
+    # the sharpen factor is set after training (calibrate_sharpen), not learned with it
+    changed = sorted(k for k in saved if k in (config or {}) and saved[k] != config[k]
+                     and k != "sharpen")
     if changed:
         print(f"[psn] {name}: saved with another config ({', '.join(changed)}); training it again")
         return None
     return {**extra, "skipped": True}
+
+
+def _resharpen(wdir: Path, name: str, kept: dict, sharpen: float | None, y: torch.Tensor,
+               z: torch.Tensor, seed: int, data_hash: str | None = None) -> dict:
+    """A kept PSN with its sharpen factor as asked (``sharpen``) or calibrated; saved before
+    calibration existed, it is calibrated now (its weights do not change)."""
+    if sharpen is None and "mid_share_real" in kept:
+        return kept
+    model = weights.load_module(wdir, name)
+    info = {k: v for k, v in kept.items() if k != "skipped"}
+    if sharpen is None:
+        info.update(calibrate_sharpen(model, y, z, seed=seed), calibrated_on=data_hash)
+    else:
+        info = {k: v for k, v in info.items()
+                if not k.startswith("mid_share") and k != "calibrated_on"}
+        info["sharpen"] = float(sharpen)
+    if model.config.sharpen != info["sharpen"]:
+        weights.update_record(wdir, name, config={"sharpen": info["sharpen"]}, extra=info)
+        print(f"[psn] {name}: kept; sharpen factor set to {info['sharpen']}")
+    return {**info, "skipped": True}
+
+
+def sharpen_psns(run_dir: Path, dataset, kinds: list[str], seed: int = 0,
+                 encode: Encode | None = None) -> dict:
+    """Calibrate the sharpen factor of the run's saved PSNs of ``kinds`` on this dataset's test
+    pairs, whatever codes they learned from (an unpacked bundle's, say); weights unchanged."""
+    run_dir = Path(run_dir)
+    wdir = run_dir / "weights"
+    if encode is None:
+        encode = load_encoder(run_dir)
+    codes = encode_dataset(dataset, encode, seed, run_dir / "cache" / "psn_codes.safetensors")
+    y_te = codes["y_test"]
+    z_te = codes["z_parts"][torch.as_tensor(codes["test"].target_part)]
+    results = {}
+    for kind in kinds:
+        name = f"psn_{kind}"
+        if not (wdir / f"{name}.json").is_file():
+            raise FileNotFoundError(f"no {name} in {wdir}: train the psn stage first")
+        rec = json.loads((wdir / f"{name}.json").read_text())
+        info = {k: v for k, v in rec.get("extra", {}).items() if not k.startswith("mid_share")}
+        results[kind] = _resharpen(wdir, name, info, None, y_te, z_te, seed,
+                                   getattr(dataset, "meta", {}).get("hash"))
+    return results
 
 
 def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", seed: int = 0,
@@ -285,9 +365,12 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
     for i, kind in enumerate(kinds):
         name = f"psn_{kind}"
         cfg = make_config(kind, **(configs or {}).get(kind, {}))
+        # a sharpen factor given with --psn-config is kept; otherwise it is calibrated
+        sharpen = (configs or {}).get(kind, {}).get("sharpen")
         kept = None if overwrite else _kept(wdir, name, codes_sha, cfg.to_dict())
         if kept is not None:
-            results[kind] = kept
+            results[kind] = _resharpen(wdir, name, kept, sharpen, y_te, z_te, seed,
+                                       getattr(dataset, "meta", {}).get("hash"))
             continue
         model = make_psn(kind, cfg).to(dev)
         # fixed step budget: fewer epochs over a larger pair set (see PSNConfig.ref_pairs)
@@ -302,6 +385,10 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         metrics["sample_s"] = time.perf_counter() - t2
         info = {"train_s": train_s, "epochs": epochs, "pairs": int(y_tr.shape[0]), **metrics,
                 "codes_sha256": codes_sha}
+        if sharpen is None:
+            info.update(calibrate_sharpen(model, y_te, z_te, seed=seed),
+                        calibrated_on=getattr(dataset, "meta", {}).get("hash"))
+            cfg.sharpen = info["sharpen"]
         weights.save_module(wdir, name, model, cfg, extra=info)
         results[kind] = info
     if classifier:

@@ -94,6 +94,19 @@ def save_module(directory: str | os.PathLike, name: str, module: nn.Module, conf
     return rec
 
 
+def update_record(directory: str | os.PathLike, name: str, config: dict | None = None,
+                  extra: dict | None = None) -> dict:
+    """Rewrite fields of ``<name>.json``'s config and extra, leaving its weights file (and so
+    its sha256) as it is: for settings fixed after training, such as a PSN's sharpen factor."""
+    path = Path(directory) / f"{name}.json"
+    rec = _read_json(path)
+    rec["config"] = {**rec.get("config", {}), **(config or {})}
+    if extra is not None:
+        rec["extra"] = extra
+    _write_json(path, rec)
+    return rec
+
+
 def _read_json(path: Path) -> dict:
     if not path.is_file():
         raise WeightsError(f"{path}: missing")
