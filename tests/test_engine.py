@@ -252,3 +252,27 @@ def test_parts_go_to_their_side_of_the_seat(session):
         assert model == "mdn" or not any(wrong)
         for s, w in zip(rnd.suggestions, wrong):
             assert (s.translation[2] > seat_z) == ((label != "legs") != w)
+
+
+def test_candidates_are_sharpened_by_the_psns_factor(session):
+    """A round's candidates are the PSN's samples pushed towards 0 and 1 by its config's
+    sharpen factor (1: as sampled), so fewer code entries sit between the corners."""
+    import torch
+
+    from diverse_parts.engine import pipeline
+    from diverse_parts.engine.models.psn import sharpen_codes
+
+    models = session.models
+    cond = pipeline.condition_on(models, Assembly([seat()]))
+    psn = models.psns["cimle"]
+    raw = psn.sample(cond.y, 32, torch.Generator().manual_seed(0))[0].clamp(0, 1)
+    old = psn.config.sharpen
+    try:
+        for k in (1.0, 2.5):
+            psn.config.sharpen = k
+            z = pipeline.sample_candidates(models, "cimle", cond.y, 32, torch.Generator().manual_seed(0))
+            assert torch.allclose(z, sharpen_codes(raw, k))
+        mid = lambda x: float(((x > 0.1) & (x < 0.9)).float().mean())  # noqa: E731
+        assert mid(z) < mid(raw)
+    finally:
+        psn.config.sharpen = old
