@@ -314,3 +314,29 @@ def test_sharpen_is_calibrated_to_the_real_codes_and_kept_without_retraining(tmp
     with pytest.raises(FileNotFoundError, match="psn_mdn"):
         sharpen_psns(tmp_path, ds, ["mdn"], encode=encode)
     assert mid_share(torch.tensor([0.05, 0.5, 0.95, 0.2])) == 0.5
+
+
+def test_a_calibrated_factor_ships_without_changing_where_the_model_learned(tmp_path):
+    """export --add psn_KIND --stage sharpen ships a new factor: only that model's JSON changes,
+    and the manifest's record of the data the model was trained on stays as it was (the sharpen
+    stage calibrates on this data, it does not train on it)."""
+    import shutil
+
+    from diverse_parts.engine.session import Session
+    from weights_tools import export
+
+    bundle = tmp_path / "chair"
+    shutil.copytree(Session("chair").bundle, bundle)
+    before = json.loads((bundle / weights.MANIFEST).read_text())
+    run = tmp_path / "run"
+    export.unpack(bundle, run)
+    (run / "dataset.json").write_text(json.dumps({"hash": "f" * 64}))  # other data than the bundle's
+    weights.update_record(run / "weights", "psn_cimle", config={"sharpen": 2.0})
+    weights.update_record(run / "weights", "psn_cddpm", config={"sharpen": 1.5})
+    for kind in ("cimle", "cddpm"):
+        man = export.add_to_bundle(run, bundle, f"psn_{kind}", "sharpen")
+    changed = {f for f in man["files"] if man["files"][f] != before["files"].get(f)}
+    assert changed == {"psn_cimle.json", "psn_cddpm.json"}
+    assert man["dataset"].get("models_from", {}) == before["dataset"].get("models_from", {})
+    loaded = weights.load_bundle(bundle)["modules"]
+    assert loaded["psn_cimle"].config.sharpen == 2.0 and loaded["psn_cddpm"].config.sharpen == 1.5

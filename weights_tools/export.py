@@ -153,8 +153,14 @@ def _add_to_bundle(run: Path, bundle: Path, name: str, stage: str) -> dict:
     _copy_verified(run / "weights", bundle, name)
     run_hash = _run_json(run, "dataset.json").get("hash")
     summary = dict(info.get("dataset") or {})
-    origin = {k: v for k, v in summary.get("models_from", {}).items() if k != name}
-    if run_hash and run_hash != info.get("dataset_hash"):
+    had = summary.get("models_from", {})
+    origin = {k: v for k, v in had.items() if k != name}
+    if stage == "sharpen":
+        # calibrated, not trained: the model keeps where it learned from (its JSON's extra
+        # "calibrated_on" names the data its factor was calibrated on)
+        if name in had:
+            origin[name] = had[name]
+    elif run_hash and run_hash != info.get("dataset_hash"):
         origin[name] = {"hash": run_hash, "stage": stage}
     if origin or "models_from" in summary:
         summary["models_from"] = origin
