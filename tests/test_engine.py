@@ -118,14 +118,14 @@ def test_initial_parts_and_synthesis(session):
 def test_a_shape_left_with_a_part_off_is_grown_again(session):
     """The 47th chair of a seed-0 batch (cIMLE, trained with h = 16; found by searching the
     batch's seeds, as the shipped model grows few such chairs): its first growth leaves the arms
-    off the rest. Synthesis grows the shape again from a derived seed and hands back a whole
+    off the rest (like a real part since its samples are sharpened, session 31). Synthesis grows the shape again from a derived seed and hands back a whole
     chair; asked for no retries, it hands back the broken one."""
     from diverse_parts.api import shape_seed
 
     seed = shape_seed(0, 46)
     broken = session.synthesize(iterations=3, seed=seed, model="cimle", retries=0)[0]
     assert broken.attempt == 0 and broken.parts_off() == ["arms"]
-    assert broken.faults() == ["arms off the rest", "arms unlike any real one"]
+    assert broken.faults() == ["arms off the rest"]
     whole = session.synthesize(iterations=3, seed=seed, model="cimle")[0]
     assert whole.attempt >= 1 and whole.parts_off() == [] and whole.faults() == []
     assert {p.label for p in whole.parts} >= {"seat", "back", "legs"}
