@@ -49,8 +49,9 @@ def test_reroll_check_rerolls_one_label_and_scores_like_the_training_draws(tmp_p
     ref = E.test_points(ds, np.asarray(ds.test_shapes)[:2])
     real = np.stack(RC.real_points(ds, shapes))
     d = M.chamfer_matrix(real, ref)
-    assert r["rows"]["real"]["draws"]["cov_pct"]["mean"] == 100 * M.coverage(d)
-    assert r["rows"]["real"]["draws"]["mmd_e3"]["mean"] == 1e3 * M.mmd(d)
+    # the mean of equal draws can differ from one of them in the last bit only
+    assert r["rows"]["real"]["draws"]["cov_pct"]["mean"] == pytest.approx(100 * M.coverage(d), rel=1e-12)
+    assert r["rows"]["real"]["draws"]["mmd_e3"]["mean"] == pytest.approx(1e3 * M.mmd(d), rel=1e-12)
     assert r["rows"]["real"]["draws"]["pool"] == 3
 
     # the decoded row: the same shapes, every part re-made by the implicit decoder in place
@@ -58,7 +59,7 @@ def test_reroll_check_rerolls_one_label_and_scores_like_the_training_draws(tmp_p
     dec = np.stack(RC.decoded_points(session, ds, shapes, progress=False))
     assert dec.shape == real.shape and not np.array_equal(dec, real)
     dd = M.chamfer_matrix(dec, ref)
-    assert r["rows"]["decoded"]["draws"]["mmd_e3"]["mean"] == 1e3 * M.mmd(dd)
+    assert r["rows"]["decoded"]["draws"]["mmd_e3"]["mean"] == pytest.approx(1e3 * M.mmd(dd), rel=1e-12)
     # a decoded chair stays near its real self: nearer than to any other training chair
     self_cd = M.chamfer_matrix(dec, real)
     assert (np.argmin(self_cd, axis=1) == np.arange(len(shapes))).all()
