@@ -362,6 +362,7 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
     z_te = zp[torch.as_tensor(codes["test"].target_part)]
     # what the PSNs learn from: a saved one is kept only if it learned from these very codes
     codes_sha = _sha256(y_tr, z_tr)
+    data_hash = getattr(dataset, "meta", {}).get("hash")  # what the factors are calibrated on
     for i, kind in enumerate(kinds):
         name = f"psn_{kind}"
         cfg = make_config(kind, **(configs or {}).get(kind, {}))
@@ -369,8 +370,7 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         sharpen = (configs or {}).get(kind, {}).get("sharpen")
         kept = None if overwrite else _kept(wdir, name, codes_sha, cfg.to_dict())
         if kept is not None:
-            results[kind] = _resharpen(wdir, name, kept, sharpen, y_te, z_te, seed,
-                                       getattr(dataset, "meta", {}).get("hash"))
+            results[kind] = _resharpen(wdir, name, kept, sharpen, y_te, z_te, seed, data_hash)
             continue
         model = make_psn(kind, cfg).to(dev)
         # fixed step budget: fewer epochs over a larger pair set (see PSNConfig.ref_pairs)
@@ -386,8 +386,7 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         info = {"train_s": train_s, "epochs": epochs, "pairs": int(y_tr.shape[0]), **metrics,
                 "codes_sha256": codes_sha}
         if sharpen is None:
-            info.update(calibrate_sharpen(model, y_te, z_te, seed=seed),
-                        calibrated_on=getattr(dataset, "meta", {}).get("hash"))
+            info.update(calibrate_sharpen(model, y_te, z_te, seed=seed), calibrated_on=data_hash)
             cfg.sharpen = info["sharpen"]
         weights.save_module(wdir, name, model, cfg, extra=info)
         results[kind] = info
