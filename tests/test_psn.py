@@ -270,7 +270,7 @@ def test_sharpen_is_calibrated_to_the_real_codes_and_kept_without_retraining(tmp
     train_psn calibrates the factor that gives its samples as few entries between the corners
     as the real codes have; the sharpen stage does the same to a saved PSN without training it
     again, leaving its weights file as it is; a factor given with --psn-config is kept."""
-    from weights_tools.train_psn import calibrate_sharpen, mid_share, sharpen_psns
+    from weights_tools.train_psn import calibrate_sharpen, draw_samples, mid_share, sharpen_psns
 
     d = 16
     g = torch.Generator().manual_seed(0)
@@ -283,6 +283,13 @@ def test_sharpen_is_calibrated_to_the_real_codes_and_kept_without_retraining(tmp
     cal = calibrate_sharpen(m, y[:128], z[:128], seed=0)
     assert cal["mid_share_real"] == 0.0 and cal["mid_share_raw"] > 0.2, cal
     assert cal["sharpen"] > 1.5 and cal["mid_share_sharpened"] <= cal["mid_share_raw"] / 2, cal
+    # the psn stage draws the test samples once for its metrics and the calibration alike
+    smp = draw_samples(m, y[:128], seed=0)
+    assert smp.shape == (128, 8, d)
+    assert calibrate_sharpen(m, y[:128], z[:128], seed=0, samples=smp) == cal
+    assert psn_metrics(m, y[:128], z[:128], seed=0, samples=smp) == psn_metrics(m, y[:128], z[:128], seed=0)
+    # and the calibration reads the samples it is given: binary ones need no sharpening
+    assert calibrate_sharpen(m, y[:128], z[:128], samples=smp.clamp(0, 1).round())["sharpen"] == 1.0
 
     ds = _fake_dataset()
     w = torch.randn(32 ** 3, D, generator=torch.Generator().manual_seed(0)) / 40

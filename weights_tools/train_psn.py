@@ -178,22 +178,32 @@ def fit(model: torch.nn.Module, y: torch.Tensor, z: torch.Tensor, epochs: int, b
 
 # ----------------------------------------------------------------------------- metrics
 @torch.no_grad()
-def psn_metrics(model: PSNBase, y: torch.Tensor, z: torch.Tensor, k: int = EVAL_K, seed: int = 0,
-                max_pairs: int = EVAL_PAIRS, batch: int = 256) -> dict:
-    """Sampling metrics on held-out pairs: mean min-of-k Euclidean distance of k suggestions to
-    the target (fidelity/coverage of the real part), mean pairwise distance among the k
-    suggestions (diversity), and for the MDN the test NLL."""
+def draw_samples(model: PSNBase, y: torch.Tensor, k: int = EVAL_K, seed: int = 0,
+                 max_pairs: int = EVAL_PAIRS, batch: int = 256) -> torch.Tensor:
+    """k samples for each of the first ``max_pairs`` held-out conditions, ``(m, k, D)``, in one
+    seeded draw: the metrics and the sharpen calibration read the same samples."""
     model.eval()
     g = torch.Generator().manual_seed(seed)
-    m = min(max_pairs, y.shape[0])
-    y, z = y[:m], z[:m]  # pairs are in a seeded random order already
-    mins, pair = [], []
-    for s in range(0, m, batch):
-        smp = model.sample(y[s:s + batch], k, generator=g)
-        mins.append((smp - z[s:s + batch, None]).norm(dim=-1).min(1).values)
-        d = torch.cdist(smp, smp)
-        pair.append(d.sum((1, 2)) / (k * (k - 1)))
-    out = {"min_of_k_dist": float(torch.cat(mins).mean()), "pairwise_dist": float(torch.cat(pair).mean()),
+    m = min(max_pairs, y.shape[0])  # pairs are in a seeded random order already
+    return torch.cat([model.sample(y[s:min(m, s + batch)], k, generator=g)
+                      for s in range(0, m, batch)])
+
+
+@torch.no_grad()
+def psn_metrics(model: PSNBase, y: torch.Tensor, z: torch.Tensor, k: int = EVAL_K, seed: int = 0,
+                max_pairs: int = EVAL_PAIRS, batch: int = 256,
+                samples: torch.Tensor | None = None) -> dict:
+    """Sampling metrics on held-out pairs: mean min-of-k Euclidean distance of k suggestions to
+    the target (fidelity/coverage of the real part), mean pairwise distance among the k
+    suggestions (diversity), and for the MDN the test NLL. ``samples``: ``draw_samples``'s
+    output for the same arguments, when the caller has drawn them already."""
+    smp = draw_samples(model, y, k, seed, max_pairs, batch) if samples is None else samples
+    m, k = smp.shape[:2]
+    y, z = y[:m], z[:m]
+    mins = (smp - z[:, None]).norm(dim=-1).min(1).values
+    d = torch.cdist(smp, smp)
+    pair = d.sum((1, 2)) / (k * (k - 1))
+    out = {"min_of_k_dist": float(mins.mean()), "pairwise_dist": float(pair.mean()),
            "k": k, "pairs": m}
     if hasattr(model, "log_prob"):
         out["nll"] = float(-torch.cat([model.log_prob(y[s:s + batch], z[s:s + batch])
@@ -212,19 +222,17 @@ def mid_share(z: torch.Tensor) -> float:
 @torch.no_grad()
 def calibrate_sharpen(model: PSNBase, y: torch.Tensor, z: torch.Tensor, k: int = EVAL_K,
                       seed: int = 0, max_pairs: int = EVAL_PAIRS, batch: int = 256,
-                      iters: int = 20) -> dict:
+                      iters: int = 20, samples: torch.Tensor | None = None) -> dict:
     """The sharpen factor (``PSNConfig.sharpen``) at which the model's samples on held-out
     pairs have as few entries between the corners as the real codes ``z`` do.
 
     A PSN trained on squared error hedges an entry it is unsure of towards 0.5, and such
     entries decode to parts between the modes: thin bars melt and legs look alike. Sharpening
     in logit space undoes the hedging without moving the sample's corner. Found by bisection
-    on [1, 8] (the share falls as the factor grows); 1 when the samples are as sharp already."""
-    model.eval()
-    g = torch.Generator().manual_seed(seed)
-    m = min(max_pairs, y.shape[0])
-    smp = torch.cat([model.sample(y[s:min(m, s + batch)], k, generator=g).clamp(0, 1)
-                     for s in range(0, m, batch)])
+    on [1, 8] (the share falls as the factor grows); 1 when the samples are as sharp already.
+    ``samples``: ``draw_samples``'s output for the same arguments, if drawn already."""
+    smp = draw_samples(model, y, k, seed, max_pairs, batch) if samples is None else samples
+    smp = smp.clamp(0, 1)
     want, raw = mid_share(z), mid_share(smp)
     lo, hi = 1.0, 8.0
     if raw > want:
@@ -381,12 +389,14 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         train_s = time.perf_counter() - t1
         model = model.cpu()
         t2 = time.perf_counter()
-        metrics = psn_metrics(model, y_te, z_te, seed=seed)
+        smp = draw_samples(model, y_te, seed=seed)
+        metrics = psn_metrics(model, y_te, z_te, seed=seed, samples=smp)
         metrics["sample_s"] = time.perf_counter() - t2
         info = {"train_s": train_s, "epochs": epochs, "pairs": int(y_tr.shape[0]), **metrics,
                 "codes_sha256": codes_sha}
         if sharpen is None:
-            info.update(calibrate_sharpen(model, y_te, z_te, seed=seed), calibrated_on=data_hash)
+            info.update(calibrate_sharpen(model, y_te, z_te, seed=seed, samples=smp),
+                        calibrated_on=data_hash)
             cfg.sharpen = info["sharpen"]
         weights.save_module(wdir, name, model, cfg, extra=info)
         results[kind] = info
