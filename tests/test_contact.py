@@ -1,8 +1,9 @@
 """Contact snap (engine/contact.py) on hand-made boxes, and in a real suggestion round."""
 import numpy as np
+from scipy import ndimage
 
 from diverse_parts.engine.contact import (ContactField, box_grid, detached_pieces, gap_and_overlap,
-                                          snap)
+                                          part_grid, snap, surface_cells)
 from tests.meshes import cube
 
 R = 64
@@ -141,3 +142,28 @@ def test_legs_that_touch_with_one_leg_move_up_until_all_do():
     # a limit the move would break leaves the part where it was
     tight = snap(fl, v, f, max_gap=4, max_overlap=0.0)
     assert tight.detached == 3 and not tight.shift.any()
+
+
+def test_a_bar_thinner_than_a_voxel_keeps_legs_in_one_piece_on_the_shell_grid():
+    """A stretcher thinner than a voxel holds no voxel centre: on the solid grid the stub it
+    holds up seems to float; the surface's cells keep the legs one piece (contact_shell)."""
+    fl = field()
+    leg = box((-0.28, -0.03, -0.45), (-0.22, 0.03, -0.05))     # touches the seat
+    stub = box((0.22, -0.03, -0.45), (0.28, 0.03, -0.30))      # short of it
+    bar = box((-0.22, -0.001, -0.405), (0.22, 0.004, -0.400))  # between voxel centres
+    v = np.concatenate([leg[0], stub[0], bar[0]])
+    f = np.concatenate([leg[1], stub[1] + 8, bar[1] + 16])
+    assert not box_grid(*bar, R).any()
+    assert surface_cells(*bar, R).sum() >= 0.44 * R  # the bar's length, voxel by voxel
+    assert detached_pieces(fl, part_grid(v, f, R)) == 1
+    assert detached_pieces(fl, part_grid(v, f, R, shell=True)) == 0
+    assert snap(fl, v, f, max_gap=4, max_overlap=0.1).detached == 1
+    assert snap(fl, v, f, max_gap=4, max_overlap=0.1, shell=True).detached == 0
+    # a stub with nothing holding it up still floats on the shell grid
+    v2, f2 = np.concatenate([leg[0], stub[0]]), np.concatenate([leg[1], stub[1] + 8])
+    assert snap(fl, v2, f2, max_gap=4, max_overlap=0.1, shell=True).detached == 1
+    # the shell adds only cells the surface passes through: the solid grid's neighbours
+    solid = box_grid(v, f, R)
+    near = ndimage.binary_dilation(solid, np.ones((3, 3, 3), bool))
+    extra = part_grid(v, f, R, shell=True) & ~solid
+    assert extra.any() and not (extra & ~near & ~surface_cells(*bar, R)).any()

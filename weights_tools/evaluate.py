@@ -32,6 +32,7 @@ of each test shape at their true placement) calibrates the suggestion counts.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -51,6 +52,7 @@ from diverse_parts.engine import weights as engine_weights
 from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
 from diverse_parts.engine.contact import box_grid
 from diverse_parts.engine.models.pcn import prepare_volume
+from diverse_parts.engine.selection import FilterConfig
 
 from . import baselines as B
 from . import metrics as M
@@ -87,15 +89,36 @@ def log(msg: str) -> None:
 
 # ---- shared helpers ---------------------------------------------------------------------------
 
-def open_session(category: str, weights: str | Path):
-    """A Session on the bundle at ``weights`` (the category folder, or a folder holding it)."""
+def filter_config(settings: Sequence[str] = ()) -> FilterConfig:
+    """The rounds' FilterConfig with ``FIELD=VALUE`` settings (``--filter``) applied; the
+    value is read as the field's type (booleans as true/false)."""
+    cfg = FilterConfig()
+    for item in settings:
+        key, sep, value = item.partition("=")
+        field_ = next((f for f in dataclasses.fields(cfg) if f.name == key), None)
+        if not sep or field_ is None:
+            names = ", ".join(f.name for f in dataclasses.fields(cfg))
+            raise ValueError(f"--filter wants FIELD=VALUE with FIELD one of {names}; got {item!r}")
+        kind = type(getattr(cfg, key))
+        if kind is bool:
+            if value.lower() not in ("true", "false"):
+                raise ValueError(f"--filter {key} wants true or false, got {value!r}")
+            setattr(cfg, key, value.lower() == "true")
+        else:
+            setattr(cfg, key, kind(value))
+    return cfg
+
+
+def open_session(category: str, weights: str | Path, filters: Sequence[str] = ()):
+    """A Session on the bundle at ``weights`` (the category folder, or a folder holding it),
+    its rounds filtered by ``filter_config(filters)``."""
     from diverse_parts.engine.session import Session
 
-    w = Path(weights)
+    w, cfg = Path(weights), filter_config(filters)
     if (w / "manifest.json").is_file() and w.name == category:
-        return Session(category, weights_dir=w.parent)
+        return Session(category, weights_dir=w.parent, filters=cfg)
     if (w / category / "manifest.json").is_file():
-        return Session(category, weights_dir=w)
+        return Session(category, weights_dir=w, filters=cfg)
     raise engine_weights.WeightsError(f"{w}: no manifest.json for category {category!r}")
 
 
@@ -722,10 +745,11 @@ def default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
-def _worker_init(category: str, weights: str, data: str, threads: int) -> None:
+def _worker_init(category: str, weights: str, data: str, threads: int,
+                 filters: Sequence[str] = ()) -> None:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    _WORKER.update(ds=load_dataset(data), session=open_session(category, weights))
+    _WORKER.update(ds=load_dataset(data), session=open_session(category, weights, filters))
 
 
 def _worker_rounds(psn: str, ranks: list[int], shapes: list[int], bank: PartBank,
@@ -778,7 +802,8 @@ class Workers:
         if n > 1:
             self.pool = ProcessPoolExecutor(
                 n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
-                initargs=(args.category, str(args.weights), str(args.data), ROUND_THREADS))
+                initargs=(args.category, str(args.weights), str(args.data), ROUND_THREADS,
+                          tuple(args.filter)))
 
     def _submit(self, fn: Callable, local: Callable, psn: str, shapes: np.ndarray,
                 *extra) -> Pending:
@@ -846,7 +871,7 @@ def run(args) -> dict:
     n = args.n or (N_QUICK if args.quick else N_FULL)
     torch.manual_seed(0)
     ds = load_dataset(args.data)
-    session = open_session(args.category, args.weights)
+    session = open_session(args.category, args.weights, args.filter)
     figures = None
     if args.update_manifest:
         from .train import dataset_figures
@@ -857,7 +882,7 @@ def run(args) -> dict:
         # write it before they run, so that this run scores the bundle as it will ship.
         update_manifest(session, None, command_line(args), ds, figures)
         log(f"dataset summary of {session.bundle / 'manifest.json'} brought up to date first")
-        session = open_session(args.category, args.weights)
+        session = open_session(args.category, args.weights, args.filter)
     psns = [p for p in (args.psn or session.psn_kinds) if p in session.psn_kinds]
     result: dict = {"category": args.category, "n": int(n), "psns": psns,
                     "weights": str(args.weights), "data": str(args.data),
@@ -1078,6 +1103,8 @@ def command_line(args) -> str:
         parts.append(f"--initial-part {args.initial_part}")
     if getattr(args, "synthesis_start", "prior") != "prior":
         parts.append(f"--synthesis-start {args.synthesis_start}")
+    for item in getattr(args, "filter", ()):
+        parts.append(f"--filter {item}")
     if getattr(args, "merge_into", None):
         parts.append(f"--merge-into {args.merge_into}")
     if args.train_baselines:
@@ -1136,6 +1163,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    help="with --synthesis-seeds: merge this run's seed spreads (and the training "
                    "set's draws) into a full evaluation's JSON, rewrite it, and with --report "
                    "render its block from the merged result")
+    p.add_argument("--filter", action="append", default=[], metavar="FIELD=VALUE",
+                   help="set a field of the rounds' FilterConfig (repeatable), e.g. "
+                   "contact_shell=true; default: the add-on's own")
     p.add_argument("--workers", type=int, default=default_workers(),
                    help="processes playing the suggestion rounds (default: the CPU count, at "
                    "most 4; 1 plays them in this process)")
@@ -1151,6 +1181,11 @@ def main(argv: list[str]) -> int:
     if args.merge_into and (args.synthesis_seeds < 2 or not Path(args.merge_into).is_file()):
         print("evaluate: --merge-into needs --synthesis-seeds K > 1 and an existing full "
               f"evaluation JSON ({args.merge_into})", file=sys.stderr)
+        return 2
+    try:
+        filter_config(args.filter)
+    except ValueError as exc:
+        print(f"evaluate: {exc}", file=sys.stderr)
         return 2
     try:
         result = run(args)

@@ -45,6 +45,37 @@ def box_grid(verts: np.ndarray, faces: np.ndarray, res: int) -> np.ndarray:
         return np.zeros((res,) * 3, bool)
 
 
+def surface_cells(verts: np.ndarray, faces: np.ndarray, res: int) -> np.ndarray:
+    """Bool ``res``^3 grid over the shape box of the cells the mesh's surface passes through,
+    sampled at under half a voxel's spacing on every triangle.
+
+    A bar thinner than a voxel (a chair's stretcher, an office base's spoke) holds no voxel
+    centre, so the solid grid alone breaks it into pieces that seem to touch nothing."""
+    tri = (np.asarray(verts, np.float64)[np.asarray(faces, np.int64)] + 0.5) * res
+    out = np.zeros((res,) * 3, bool)
+    if not len(tri):
+        return out
+    edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(1)
+    steps = np.clip(np.ceil(2 * edge), 1, 2 * res).astype(np.int64)
+    for k in np.unique(steps):  # triangles of one size share a barycentric lattice
+        i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        keep = i + j <= k
+        a, b = (i[keep] / k)[:, None], (j[keep] / k)[:, None]
+        t = tri[steps == k][:, None]
+        pts = t[..., 0, :] * (1 - a - b) + t[..., 1, :] * a + t[..., 2, :] * b
+        idx = np.floor(pts.reshape(-1, 3)).astype(np.int64)
+        idx = idx[((idx >= 0) & (idx < res)).all(1)]
+        out[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return out
+
+
+def part_grid(verts: np.ndarray, faces: np.ndarray, res: int, shell: bool = False) -> np.ndarray:
+    """The grid the snap judges a part on: ``box_grid``, plus with ``shell`` the cells its
+    surface passes through (``surface_cells``), so thin bars stay in one piece."""
+    grid = box_grid(verts, faces, res)
+    return grid | surface_cells(verts, faces, res) if shell else grid
+
+
 def gap_and_overlap(field: ContactField, part: np.ndarray) -> tuple[float, float]:
     """(voxel distance from the part to the assembly, 0 if they share voxels; fraction of the
     part's voxels inside the assembly)."""
@@ -89,12 +120,13 @@ class Snap:
 
 
 def snap(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: float,
-         max_overlap: float) -> Snap:
+         max_overlap: float, shell: bool = False) -> Snap:
     """Bring the part at ``verts`` (shape frame) into contact with the assembly: no move when it
     already touches, is too far, or cannot touch without overlapping more than ``max_overlap``.
-    One voxelisation; candidate moves are whole-voxel shifts of that grid."""
+    One voxelisation (``part_grid``, with ``shell`` its surface's cells too); candidate moves
+    are whole-voxel shifts of that grid."""
     res = field.grid.shape[0]
-    part = box_grid(verts, faces, res)
+    part = part_grid(verts, faces, res, shell)
     gap, _ = gap_and_overlap(field, part)
     move = np.zeros(3, np.int64)
     if np.isfinite(gap) and 1.0 < gap <= max_gap:

@@ -662,7 +662,8 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
         si, ti = placement(i)                                                         # 8
         shift, gap, pieces = np.zeros(3), 0.0, 0
         if contact is not None:
-            got = snap(contact, verts * si + ti, faces, filters.snap_voxels, filters.snap_overlap)
+            got = snap(contact, verts * si + ti, faces, filters.snap_voxels, filters.snap_overlap,
+                       filters.contact_shell)
             shift, gap, pieces = got.shift, got.gap, got.detached
             ti = ti + shift
         sug = Suggestion(
