@@ -167,3 +167,17 @@ def test_a_bar_thinner_than_a_voxel_keeps_legs_in_one_piece_on_the_shell_grid():
     near = ndimage.binary_dilation(solid, np.ones((3, 3, 3), bool))
     extra = part_grid(v, f, R, shell=True) & ~solid
     assert extra.any() and not (extra & ~near & ~surface_cells(*bar, R)).any()
+
+
+def test_on_the_shell_grid_the_gap_is_still_measured_on_the_solid_grid():
+    """The shell only counts pieces: a back whose surface cells touch the seat while its solid
+    cells stop two voxels short still comes down, as the positioning check judges solid cells."""
+    fl = field()
+    bottom = 35.9 / R - 0.5  # surface cell 35 touches the seat's top cell 34; solid starts at 36
+    v, f = box((-0.3, 0.2, bottom), (0.3, 0.28, 0.45))
+    assert gap_and_overlap(fl, part_grid(v, f, R, shell=True))[0] <= 1
+    assert gap_and_overlap(fl, box_grid(v, f, R))[0] == 2
+    got = snap(fl, v, f, max_gap=4, max_overlap=0.1, shell=True)
+    assert got.shift[2] < 0 and got.gap <= 1 and got.detached == 0
+    gap, ov = gap_and_overlap(fl, box_grid(v + got.shift, f, R))
+    assert gap <= 1 and ov <= 0.1

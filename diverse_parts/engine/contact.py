@@ -70,8 +70,8 @@ def surface_cells(verts: np.ndarray, faces: np.ndarray, res: int) -> np.ndarray:
 
 
 def part_grid(verts: np.ndarray, faces: np.ndarray, res: int, shell: bool = False) -> np.ndarray:
-    """The grid the snap judges a part on: ``box_grid``, plus with ``shell`` the cells its
-    surface passes through (``surface_cells``), so thin bars stay in one piece."""
+    """The grid the snap counts a part's pieces on: ``box_grid``, plus with ``shell`` the cells
+    its surface passes through (``surface_cells``), so thin bars stay in one piece."""
     grid = box_grid(verts, faces, res)
     return grid | surface_cells(verts, faces, res) if shell else grid
 
@@ -123,10 +123,14 @@ def snap(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: flo
          max_overlap: float, shell: bool = False) -> Snap:
     """Bring the part at ``verts`` (shape frame) into contact with the assembly: no move when it
     already touches, is too far, or cannot touch without overlapping more than ``max_overlap``.
-    One voxelisation (``part_grid``, with ``shell`` its surface's cells too); candidate moves
-    are whole-voxel shifts of that grid."""
+    The gap and the move are judged on the solid grid (``box_grid``), as the evaluation's
+    positioning check is; with ``shell`` the cells the surface passes through join it only for
+    counting pieces, so a bar thinner than a voxel does not break legs apart. (Judging the gap
+    on the shell too stops a part once its surface cells touch, short of solid contact.)
+    Candidate moves are whole-voxel shifts of the grid."""
     res = field.grid.shape[0]
-    part = part_grid(verts, faces, res, shell)
+    part = box_grid(verts, faces, res)
+    extra = surface_cells(verts, faces, res) & ~part if shell else None
     gap, _ = gap_and_overlap(field, part)
     move = np.zeros(3, np.int64)
     if np.isfinite(gap) and 1.0 < gap <= max_gap:
@@ -140,6 +144,8 @@ def snap(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: flo
             if g2 <= 1.0 and ov <= max_overlap:
                 part, gap, move = moved, g2, k
                 break
+    if extra is not None:
+        part = part | shifted(extra, move)
     pieces = detached_pieces(field, part)
     if pieces and gap <= 1.0:
         k, pieces = attach_pieces(field, part, max_gap, max_overlap, pieces)
