@@ -555,18 +555,18 @@ def test_synthesis_can_start_from_a_real_training_part(ds):
 def test_filter_settings_reach_this_process_and_the_workers(ds, capsys):
     """``--filter FIELD=VALUE`` sets the rounds' FilterConfig in this process's session and in
     each worker's, and is written into the Regenerate line; a wrong one stops the run."""
-    assert E.filter_config(["contact_shell=true", "snap_voxels=3"]).contact_shell is True
+    assert E.filter_config(["contact_shell=false", "snap_voxels=3"]).contact_shell is False
     assert E.filter_config(["snap_voxels=3"]).snap_voxels == 3.0
     assert E.filter_config([]) == E.FilterConfig()
     for bad in (["contact_shell=yes"], ["nope=1"], ["snap_voxels"]):
         with pytest.raises(ValueError):
             E.filter_config(bad)
-    assert E.open_session("chair", WEIGHTS, ["contact_shell=true"]).filters.contact_shell
-    E._worker_init("chair", str(WEIGHTS), str(ds.path), 1, ("contact_shell=true",))
-    assert E._WORKER["session"].filters.contact_shell
+    assert not E.open_session("chair", WEIGHTS, ["contact_shell=false"]).filters.contact_shell
+    E._worker_init("chair", str(WEIGHTS), str(ds.path), 1, ("contact_shell=false",))
+    assert not E._WORKER["session"].filters.contact_shell
     args = E.parse(["--category", "chair", "--weights", "w", "--data", "d",
-                    "--filter", "contact_shell=true"])
-    assert "--filter contact_shell=true" in E.command_line(args)
+                    "--filter", "contact_shell=false"])
+    assert "--filter contact_shell=false" in E.command_line(args)
     assert E.main(["--category", "chair", "--weights", str(WEIGHTS), "--data", str(ds.path),
                    "--filter", "contact_shell=maybe"]) == 2
     assert "contact_shell wants true or false" in capsys.readouterr().err

@@ -26,11 +26,12 @@ class FilterConfig:
     # assembly is moved onto it, if it then overlaps by at most snap_overlap. 0 disables.
     snap_voxels: float = 4.0
     snap_overlap: float = 0.10
-    # The snap judges contact and pieces on the part's solid grid plus the cells its surface
-    # passes through: a bar thinner than a voxel holds no voxel centre, so on the solid grid
-    # alone stretchers and spokes broke legs into pieces "touching nothing", and rounds held
-    # those legs back (docs/RESULTS.md, session 32). False: the solid grid alone.
-    contact_shell: bool = False
+    # The snap counts a part's pieces on its solid grid plus the cells its surface passes
+    # through: a bar thinner than a voxel holds no voxel centre, so on the solid grid alone
+    # stretchers and spokes broke legs into pieces "touching nothing", and rounds held those
+    # legs back (docs/RESULTS.md, sessions 32-34). The gap and the move stay on the solid grid,
+    # as the evaluation's positioning check judges. False: pieces on the solid grid too.
+    contact_shell: bool = True
 
     def contact_reach(self) -> int:
         """How far (dilation steps at 32^3) a candidate counts as touching: ``contact_voxels``
