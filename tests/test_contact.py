@@ -2,8 +2,8 @@
 import numpy as np
 from scipy import ndimage
 
-from diverse_parts.engine.contact import (ContactField, box_grid, detached_pieces, gap_and_overlap,
-                                          part_grid, snap, surface_cells)
+from diverse_parts.engine.contact import (ContactField, attach_pieces, box_grid, detached_pieces,
+                                          gap_and_overlap, part_grid, shifted, snap, surface_cells)
 from tests.meshes import cube
 
 R = 64
@@ -181,3 +181,20 @@ def test_on_the_shell_grid_the_gap_is_still_measured_on_the_solid_grid():
     assert got.shift[2] < 0 and got.gap <= 1 and got.detached == 0
     gap, ov = gap_and_overlap(fl, box_grid(v + got.shift, f, R))
     assert gap <= 1 and ov <= 0.1
+
+
+def test_attaching_pieces_on_the_shell_grid_makes_the_solid_grid_touch():
+    """The shell's surface cells only join pieces: a move that brings them, and not the part's
+    solid cells, to the assembly would leave a part the positioning check calls not touching."""
+    fl = field()
+    top = int(np.argwhere(fl.grid)[:, 2].max())  # the seat's top cell
+    solid = np.zeros_like(fl.grid)
+    solid[28:37, 28:37, top + 4:top + 7] = True  # a slab 3 voxels above the seat
+    shell = solid.copy()
+    shell[28:37, 28:37, top + 3] = True           # its underside's surface cells
+    assert detached_pieces(fl, shell) == 1
+    k, left = attach_pieces(fl, shell, 4, 0.1, 1, solid)
+    assert left == 0 and gap_and_overlap(fl, shifted(solid, k))[0] <= 1
+    # judged on all its cells, the first move that lets the surface cells touch is taken
+    k_all, _ = attach_pieces(fl, shell, 4, 0.1, 1)
+    assert gap_and_overlap(fl, shifted(solid, k_all))[0] > 1

@@ -144,25 +144,29 @@ def snap(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: flo
             if g2 <= 1.0 and ov <= max_overlap:
                 part, gap, move = moved, g2, k
                 break
+    solid = part
     if extra is not None:
         part = part | shifted(extra, move)
     pieces = detached_pieces(field, part)
     if pieces and gap <= 1.0:
-        k, pieces = attach_pieces(field, part, max_gap, max_overlap, pieces)
+        k, pieces = attach_pieces(field, part, max_gap, max_overlap, pieces, solid)
         move = move + k
     return Snap(move / res, gap, pieces)
 
 
 def attach_pieces(field: ContactField, part: np.ndarray, max_gap: float, max_overlap: float,
-                  pieces: int) -> tuple[np.ndarray, int]:
+                  pieces: int, solid: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """(whole-voxel shift, detached pieces after it): the shortest shift within ``max_gap``
     that leaves the fewest pieces of a touching part detached, overlapping the assembly by at
     most ``max_overlap``. Why: a set of legs touches the seat with one leg while the others
-    stop 2-3 voxels short of it; the gap snap sees only the nearest leg."""
+    stop 2-3 voxels short of it; the gap snap sees only the nearest leg. ``solid`` (a subset
+    of ``part``: its solid grid when ``part`` has surface cells too) is what must touch and
+    what the overlap is judged on, as the positioning check judges; pieces count on ``part``."""
     res = part.shape[0]
     lab, n = ndimage.label(part, np.ones((3, 3, 3)))
     cells = np.argwhere(part)
     ids = lab[part] - 1
+    judged = solid[part] if solid is not None and solid.any() else np.ones(len(cells), bool)
     r = int(np.floor(max_gap))
     steps = np.array([(x, y, z) for x in range(-r, r + 1) for y in range(-r, r + 1)
                       for z in range(-r, r + 1) if 0 < x * x + y * y + z * z <= max_gap ** 2])
@@ -174,7 +178,8 @@ def attach_pieces(field: ContactField, part: np.ndarray, max_gap: float, max_ove
         if not keep.all():
             continue  # part of it would leave the box
         d = field.distance[c[:, 0], c[:, 1], c[:, 2]]
-        if (d == 0).sum() > max_overlap * len(c) or d.min() > 1.0:
+        dj = d[judged]
+        if (dj == 0).sum() > max_overlap * len(dj) or dj.min() > 1.0:
             continue
         near = np.full(n, np.inf)
         np.minimum.at(near, ids, d)
