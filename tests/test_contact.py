@@ -3,10 +3,15 @@ import numpy as np
 from scipy import ndimage
 
 from diverse_parts.engine.contact import (ContactField, attach_pieces, box_grid, detached_pieces,
-                                          gap_and_overlap, part_grid, shifted, snap, surface_cells)
+                                          gap_and_overlap, shifted, snap, surface_cells)
 from tests.meshes import cube
 
 R = 64
+
+
+def shell_grid(v, f):
+    """The grid the snap counts pieces on with the shell: solid cells and surface cells."""
+    return box_grid(v, f, R) | surface_cells(v, f, R)
 
 
 def box(lo, hi):
@@ -155,8 +160,8 @@ def test_a_bar_thinner_than_a_voxel_keeps_legs_in_one_piece_on_the_shell_grid():
     f = np.concatenate([leg[1], stub[1] + 8, bar[1] + 16])
     assert not box_grid(*bar, R).any()
     assert surface_cells(*bar, R).sum() >= 0.44 * R  # the bar's length, voxel by voxel
-    assert detached_pieces(fl, part_grid(v, f, R)) == 1
-    assert detached_pieces(fl, part_grid(v, f, R, shell=True)) == 0
+    assert detached_pieces(fl, box_grid(v, f, R)) == 1
+    assert detached_pieces(fl, shell_grid(v, f)) == 0
     assert snap(fl, v, f, max_gap=4, max_overlap=0.1).detached == 1
     assert snap(fl, v, f, max_gap=4, max_overlap=0.1, shell=True).detached == 0
     # a stub with nothing holding it up still floats on the shell grid
@@ -165,7 +170,7 @@ def test_a_bar_thinner_than_a_voxel_keeps_legs_in_one_piece_on_the_shell_grid():
     # the shell adds only cells the surface passes through: the solid grid's neighbours
     solid = box_grid(v, f, R)
     near = ndimage.binary_dilation(solid, np.ones((3, 3, 3), bool))
-    extra = part_grid(v, f, R, shell=True) & ~solid
+    extra = shell_grid(v, f) & ~solid
     assert extra.any() and not (extra & ~near & ~surface_cells(*bar, R)).any()
 
 
@@ -175,7 +180,7 @@ def test_on_the_shell_grid_the_gap_is_still_measured_on_the_solid_grid():
     fl = field()
     bottom = 35.9 / R - 0.5  # surface cell 35 touches the seat's top cell 34; solid starts at 36
     v, f = box((-0.3, 0.2, bottom), (0.3, 0.28, 0.45))
-    assert gap_and_overlap(fl, part_grid(v, f, R, shell=True))[0] <= 1
+    assert gap_and_overlap(fl, shell_grid(v, f))[0] <= 1
     assert gap_and_overlap(fl, box_grid(v, f, R))[0] == 2
     got = snap(fl, v, f, max_gap=4, max_overlap=0.1, shell=True)
     assert got.shift[2] < 0 and got.gap <= 1 and got.detached == 0

@@ -69,13 +69,6 @@ def surface_cells(verts: np.ndarray, faces: np.ndarray, res: int) -> np.ndarray:
     return out
 
 
-def part_grid(verts: np.ndarray, faces: np.ndarray, res: int, shell: bool = False) -> np.ndarray:
-    """The grid the snap counts a part's pieces on: ``box_grid``, plus with ``shell`` the cells
-    its surface passes through (``surface_cells``), so thin bars stay in one piece."""
-    grid = box_grid(verts, faces, res)
-    return grid | surface_cells(verts, faces, res) if shell else grid
-
-
 def gap_and_overlap(field: ContactField, part: np.ndarray) -> tuple[float, float]:
     """(voxel distance from the part to the assembly, 0 if they share voxels; fraction of the
     part's voxels inside the assembly)."""
