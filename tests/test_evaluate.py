@@ -273,7 +273,13 @@ def test_merge_seeds_refuses_another_dataset_or_engine():
                            "training_set": {"draws": {"n": 100}}}}
     m = E.merge_seeds(full, seeds, "cmd")
     assert m["synthesis"]["cimle"]["seeds"] == {"offsets": [0, 1000]}
-    assert m["synthesis"]["training_set"]["draws"] == {"n": 100} and m["seeds_command"] == "cmd"
+    assert m["synthesis"]["training_set"]["draws"] == {"n": 100}
+    assert m["seeds_commands"] == {"cimle": "cmd"}
+    # a later run of another PSN adds its spread and its command; cIMLE keeps its own
+    m2 = E.merge_seeds(m, {**seeds, "synthesis": {"cgan": {**row, "seeds": {"offsets": [0]}}}},
+                       "cmd2")
+    assert m2["seeds_commands"] == {"cimle": "cmd", "cgan": "cmd2"}
+    assert m2["synthesis"]["cimle"]["seeds"] == {"offsets": [0, 1000]}
     assert "seeds" not in full["synthesis"]["cimle"]  # the input is left as it was
     with pytest.raises(ValueError, match="dataset_hash"):
         E.merge_seeds({**full, "dataset_hash": "other"}, seeds, "cmd")
@@ -405,8 +411,8 @@ def test_cli_on_three_shapes(tmp_path):
     assert merged["details"]["synthesis"]["cimle"]["seeds"] == r1["details"]["synthesis"][
         "cimle"]["seeds"]
     assert merged["details"]["synthesis"]["training_set"]["draws"]["n"] == 3
-    assert merged["details"]["seeds_command"] == r1["details"]["command"]
-    assert "--merge-into" in merged["details"]["seeds_command"]
+    assert merged["details"]["seeds_commands"] == {"cimle": r1["details"]["command"]}
+    assert "--merge-into" in merged["details"]["seeds_commands"]["cimle"]
     for key in ("diversity", "counts", "synthesis", "placement_failures"):
         assert merged[key] == r[key]
     assert merged["details"]["models"] == r["details"]["models"]

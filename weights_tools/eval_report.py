@@ -267,8 +267,12 @@ def render_section(category: str, r: dict) -> str:
         if spread:
             k0 = next(iter(spread.values()))
             L += [""]
-            if r.get("seeds_command"):  # a run of its own, on the same bundle and data
-                L += [f"Regenerate: `{r['seeds_command']}`.", ""]
+            by_command: dict[str, list[str]] = {}  # runs of their own, on the same bundle and data
+            for k, cmd in seeds_commands(r).items():
+                by_command.setdefault(cmd, []).append(k)
+            for cmd, ks in by_command.items():
+                L += [f"Regenerate ({', '.join(ks)}): `{cmd}`." if len(by_command) > 1
+                      else f"Regenerate: `{cmd}`.", ""]
             L += [f"The same synthesis played with {len(k0['offsets'])} sets of round seeds "
                   "(the k-th shape's rounds seeded k + offset; offsets "
                   f"{', '.join(map(str, k0['offsets']))}; the first is the table above): mean "
@@ -392,6 +396,15 @@ def render_section(category: str, r: dict) -> str:
                   "(summed over them). They run beside each other and beside this process's "
                   "own stages (the other entries), so the entries do not add up to the total."]
     return "\n".join(L) + "\n"
+
+
+def seeds_commands(details: dict) -> dict:
+    """{psn: the command that measured its seed spread}; JSONs from before per-PSN merges
+    carry one command for every PSN with a spread."""
+    if "seeds_commands" in details:
+        return dict(details["seeds_commands"])
+    one = details.get("seeds_command")
+    return {k: one for k, v in details.get("synthesis", {}).items() if one and "seeds" in v}
 
 
 def update_results(path: Path, category: str, r: dict) -> None:

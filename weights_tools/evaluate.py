@@ -56,7 +56,7 @@ from diverse_parts.engine.selection import FilterConfig
 
 from . import baselines as B
 from . import metrics as M
-from .eval_report import TARGET_COV, update_results
+from .eval_report import TARGET_COV, seeds_commands, update_results
 from .dataset import load_dataset, surface_samples
 
 GRID = 64
@@ -1078,8 +1078,11 @@ def merge_seeds(full: dict, seeds: dict, seeds_command: str) -> dict:
         out["synthesis"][k]["seeds"] = s_syn[k]["seeds"]
     if "draws" in s_syn.get("training_set", {}):
         out["synthesis"].setdefault("training_set", {})["draws"] = s_syn["training_set"]["draws"]
-    out["seeds_command"] = seeds_command
+    # seeds runs of one PSN each add up: every PSN keeps the command that measured its spread
+    out["seeds_commands"] = {**seeds_commands(full), **{k: seeds_command for k in merged}}
+    out.pop("seeds_command", None)
     return out
+
 
 
 def command_line(args) -> str:
