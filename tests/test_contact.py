@@ -2,16 +2,32 @@
 import numpy as np
 from scipy import ndimage
 
-from diverse_parts.engine.contact import (ContactField, attach_pieces, box_grid, detached_pieces,
-                                          gap_and_overlap, shifted, snap, surface_cells)
+from diverse_parts.engine.contact import (ContactField, Pieces, attach_pieces, box_grid,
+                                          detached_pieces, gap_and_overlap, mesh_pieces, shifted,
+                                          snap, surface_cells)
+from diverse_parts.engine.meshing import grid_to_mesh
 from tests.meshes import cube
 
 R = 64
 
 
 def shell_grid(v, f):
-    """The grid the snap counts pieces on with the shell: solid cells and surface cells."""
+    """A mesh's solid cells and the cells its surface passes through."""
     return box_grid(v, f, R) | surface_cells(v, f, R)
+
+
+def meshed(boxes, lo, hi, res=256):
+    """One mesh (marching cubes at ``res`` over the shape box) of the union of ``boxes``, as
+    the decoder's meshes are: boxes that meet are one connected surface."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    n = np.rint((hi - lo) * res).astype(int)
+    axes = [lo[a] + (np.arange(n[a]) + 0.5) / res for a in range(3)]
+    x, y, z = np.meshgrid(*axes, indexing="ij")
+    occ = np.zeros(x.shape, bool)
+    for b_lo, b_hi in boxes:
+        occ |= ((x > b_lo[0]) & (x < b_hi[0]) & (y > b_lo[1]) & (y < b_hi[1])
+                & (z > b_lo[2]) & (z < b_hi[2]))
+    return grid_to_mesh(occ.astype(np.float32), lo, lo + n / res)
 
 
 def box(lo, hi):
@@ -151,27 +167,44 @@ def test_legs_that_touch_with_one_leg_move_up_until_all_do():
 
 def test_a_bar_thinner_than_a_voxel_keeps_legs_in_one_piece_on_the_shell_grid():
     """A stretcher thinner than a voxel holds no voxel centre: on the solid grid the stub it
-    holds up seems to float; the surface's cells keep the legs one piece (contact_shell)."""
+    holds up seems to float; the mesh's surface keeps the legs one piece (contact_shell)."""
     fl = field()
-    leg = box((-0.28, -0.03, -0.45), (-0.22, 0.03, -0.05))     # touches the seat
-    stub = box((0.22, -0.03, -0.45), (0.28, 0.03, -0.30))      # short of it
-    bar = box((-0.22, -0.001, -0.405), (0.22, 0.004, -0.400))  # between voxel centres
-    v = np.concatenate([leg[0], stub[0], bar[0]])
-    f = np.concatenate([leg[1], stub[1] + 8, bar[1] + 16])
-    assert not box_grid(*bar, R).any()
-    assert surface_cells(*bar, R).sum() >= 0.44 * R  # the bar's length, voxel by voxel
+    leg = ((-0.28, -0.03, -0.45), (-0.22, 0.03, -0.05))      # touches the seat
+    stub = ((0.22, -0.03, -0.45), (0.28, 0.03, -0.30))       # short of it
+    bar = ((-0.23, -0.006, -0.410), (0.23, 0.006, -0.402))   # between voxel centres
+    v, f = meshed([leg, stub, bar], (-0.3, -0.05, -0.46), (0.3, 0.05, -0.04))
+    assert mesh_pieces(v, f, R).n == 1  # one surface
+    bv, bf = meshed([bar], (-0.3, -0.05, -0.46), (0.3, 0.05, -0.04))
+    assert not box_grid(bv, bf, R).any()
+    assert surface_cells(bv, bf, R).sum() >= 0.44 * R  # the bar's length, voxel by voxel
     assert detached_pieces(fl, box_grid(v, f, R)) == 1
-    assert detached_pieces(fl, shell_grid(v, f)) == 0
+    assert detached_pieces(fl, mesh_pieces(v, f, R)) == 0
     assert snap(fl, v, f, max_gap=4, max_overlap=0.1).detached == 1
     assert snap(fl, v, f, max_gap=4, max_overlap=0.1, shell=True).detached == 0
     # a stub with nothing holding it up still floats on the shell grid
-    v2, f2 = np.concatenate([leg[0], stub[0]]), np.concatenate([leg[1], stub[1] + 8])
+    v2, f2 = meshed([leg, stub], (-0.3, -0.05, -0.46), (0.3, 0.05, -0.04))
+    assert mesh_pieces(v2, f2, R).n == 2
     assert snap(fl, v2, f2, max_gap=4, max_overlap=0.1, shell=True).detached == 1
-    # the shell adds only cells the surface passes through: the solid grid's neighbours
-    solid = box_grid(v, f, R)
-    near = ndimage.binary_dilation(solid, np.ones((3, 3, 3), bool))
-    extra = shell_grid(v, f) & ~solid
-    assert extra.any() and not (extra & ~near & ~surface_cells(*bar, R)).any()
+
+
+def test_a_gap_under_a_voxel_leaves_two_pieces_on_the_shell_grid():
+    """An arm's rest stopping 0.8 voxel above its post: their cells are 26-adjacent, on the
+    solid grid and on the surface's cells, yet the surface leaves them apart; the rest,
+    touching nothing else, is detached (the demo's chair_0002 showed one)."""
+    fl = field()
+    top = 0.197  # the post's top cell is the one under the rest's bottom cell
+    post = box((0.2, -0.03, 0.05), (0.26, 0.03, top))         # stands on the seat
+    rest = box((0.2, -0.2, top + 0.8 / R), (0.26, 0.2, 0.24))
+    v = np.concatenate([post[0], rest[0]])
+    f = np.concatenate([post[1], rest[1] + 8])
+    assert detached_pieces(fl, box_grid(v, f, R)) == 0
+    assert detached_pieces(fl, shell_grid(v, f)) == 0
+    assert mesh_pieces(v, f, R).n == 2
+    assert snap(fl, v, f, max_gap=4, max_overlap=0.1, shell=True).detached == 1
+    # the same rest on its post, one surface, is one piece
+    v1, f1 = meshed([((0.2, -0.03, 0.05), (0.26, 0.03, 0.21)),
+                     ((0.2, -0.2, 0.2), (0.26, 0.2, 0.24))], (0.15, -0.25, 0.0), (0.3, 0.25, 0.3))
+    assert snap(fl, v1, f1, max_gap=4, max_overlap=0.1, shell=True).detached == 0
 
 
 def test_on_the_shell_grid_the_gap_is_still_measured_on_the_solid_grid():
@@ -189,16 +222,20 @@ def test_on_the_shell_grid_the_gap_is_still_measured_on_the_solid_grid():
 
 
 def test_attaching_pieces_on_the_shell_grid_makes_the_solid_grid_touch():
-    """The shell's surface cells only join pieces: a move that brings them, and not the part's
-    solid cells, to the assembly would leave a part the positioning check calls not touching."""
+    """Surface cells only join pieces: a move that brings them, and not the part's solid
+    cells, to the assembly would leave a part the positioning check calls not touching."""
     fl = field()
     top = int(np.argwhere(fl.grid)[:, 2].max())  # the seat's top cell
     solid = np.zeros_like(fl.grid)
     solid[28:37, 28:37, top + 4:top + 7] = True  # a slab 3 voxels above the seat
     shell = solid.copy()
     shell[28:37, 28:37, top + 3] = True           # its underside's surface cells
-    assert detached_pieces(fl, shell) == 1
-    k, left = attach_pieces(fl, shell, 4, 0.1, 1, solid)
+    cells = np.argwhere(shell)
+    ps = Pieces(np.concatenate([np.argwhere(solid), cells]),
+                np.r_[np.full(int(solid.sum()), -1), np.zeros(len(cells), int)],
+                np.r_[np.ones(int(solid.sum()), bool), np.zeros(len(cells), bool)], 1)
+    assert detached_pieces(fl, ps) == 1
+    k, left = attach_pieces(fl, ps, 4, 0.1, 1)
     assert left == 0 and gap_and_overlap(fl, shifted(solid, k))[0] <= 1
     # judged on all its cells, the first move that lets the surface cells touch is taken
     k_all, _ = attach_pieces(fl, shell, 4, 0.1, 1)

@@ -11,9 +11,12 @@ or parts that attach to something not built yet (a guitar head before its neck).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .voxelize import VoxelizeError, voxelize
 
@@ -87,15 +90,71 @@ def shifted(grid: np.ndarray, k: np.ndarray) -> np.ndarray:
     return out
 
 
-def detached_pieces(field: ContactField, part: np.ndarray) -> int:
-    """Pieces (26-connected) of the part grid that do not touch the assembly: a leg broken in
-    two leaves its lower half floating."""
-    if not field.grid.any() or not part.any():
-        return 0
+class Pieces(NamedTuple):
+    """A part's cells tagged by the piece they belong to (-1: none, judged only). The judged
+    cells are the part's solid grid: what must touch the assembly and what the overlap is
+    judged on, as the positioning check judges."""
+    cells: np.ndarray   # int [M, 3]; a cell may appear twice (judged, and in a piece)
+    ids: np.ndarray     # int [M], -1 or 0..n-1
+    judged: np.ndarray  # bool [M]
+    n: int
+
+    def moved(self, k: np.ndarray, res: int) -> "Pieces":
+        """Moved by whole voxels ``k``; what falls off the box is lost (as ``shifted``)."""
+        c = self.cells + np.asarray(k, np.int64)
+        keep = ((c >= 0) & (c < res)).all(1)
+        return Pieces(c[keep], self.ids[keep], self.judged[keep], self.n)
+
+
+def grid_pieces(part: np.ndarray) -> Pieces:
+    """The 26-connected pieces of a solid grid, every cell judged."""
     lab, n = ndimage.label(part, np.ones((3, 3, 3)))
-    near = np.full(n + 1, np.inf)
-    np.minimum.at(near, lab[part], field.distance[part])
-    return int((near[1:] > 1.0).sum())
+    return Pieces(np.argwhere(part), lab[part] - 1, np.ones(int(part.sum()), bool), int(n))
+
+
+def mesh_pieces(verts: np.ndarray, faces: np.ndarray, res: int,
+                solid: np.ndarray | None = None) -> Pieces:
+    """The pieces of a mesh as its connected components (triangles sharing vertices), each the
+    cells its surface passes through; the judged cells are its solid grid (``solid``, else
+    ``box_grid``).
+
+    Why the mesh and not the grid: a bar thinner than a voxel (a stretcher, an office base's
+    spoke) holds no voxel centre, so the solid grid breaks the legs it joins into pieces; and
+    cells 26-adjacent across a gap under a voxel (an arm's post stopping just short of its
+    rest) join pieces the surface leaves apart. The decoder's surface says which is which.
+    A closed piece's surface cells are at least as near the assembly as its solid cells, so
+    they alone say whether it touches."""
+    v, f = np.asarray(verts, np.float64), np.asarray(faces, np.int64)
+    solid = box_grid(v, f, res) if solid is None else solid
+    cells, ids = [np.argwhere(solid)], [np.full(int(solid.sum()), -1, np.int64)]
+    n = 0
+    if len(f):
+        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+        graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v)))
+        flab = connected_components(graph, directed=False)[1][f[:, 0]]
+        for n, piece in enumerate(np.unique(flab), 1):
+            cells.append(np.argwhere(surface_cells(v, f[flab == piece], res)))
+            ids.append(np.full(len(cells[-1]), n - 1, np.int64))
+    judged = np.zeros(sum(map(len, ids)), bool)
+    judged[:len(ids[0])] = True
+    return Pieces(np.concatenate(cells), np.concatenate(ids), judged, n)
+
+
+def detached_pieces(field: ContactField, part: np.ndarray | Pieces) -> int:
+    """Pieces (26-connected on a grid, or ``Pieces``) of the part that do not touch the
+    assembly: a leg broken in two leaves its lower half floating."""
+    pieces = grid_pieces(part) if isinstance(part, np.ndarray) else part
+    if not field.grid.any() or not len(pieces.cells):
+        return 0
+    return _left(field.distance[tuple(pieces.cells.T)], pieces)
+
+
+def _left(distance: np.ndarray, pieces: Pieces) -> int:
+    """Pieces whose nearest cell is more than a voxel from the assembly."""
+    near = np.full(pieces.n + 1, np.inf)
+    np.minimum.at(near, pieces.ids + 1, distance)  # slot 0 takes the judged-only cells
+    present = np.bincount(pieces.ids + 1, minlength=pieces.n + 1) > 0
+    return int((near[1:][present[1:]] > 1.0).sum())
 
 
 def left_off(gap: float, pieces: int) -> bool:
@@ -117,13 +176,13 @@ def snap(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: flo
     """Bring the part at ``verts`` (shape frame) into contact with the assembly: no move when it
     already touches, is too far, or cannot touch without overlapping more than ``max_overlap``.
     The gap and the move are judged on the solid grid (``box_grid``), as the evaluation's
-    positioning check is; with ``shell`` the cells the surface passes through join it only for
-    counting pieces, so a bar thinner than a voxel does not break legs apart. (Judging the gap
-    on the shell too stops a part once its surface cells touch, short of solid contact.)
+    positioning check is. Pieces are counted on the solid grid, or with ``shell`` on the
+    mesh's own components (``mesh_pieces``), so a bar thinner than a voxel does not break
+    legs apart and a gap under a voxel does not join them. (Judging the gap on the surface
+    cells too stops a part once they touch, short of solid contact.)
     Candidate moves are whole-voxel shifts of the grid."""
     res = field.grid.shape[0]
-    part = box_grid(verts, faces, res)
-    extra = surface_cells(verts, faces, res) & ~part if shell else None
+    part = unmoved = box_grid(verts, faces, res)
     gap, _ = gap_and_overlap(field, part)
     move = np.zeros(3, np.int64)
     if np.isfinite(gap) and 1.0 < gap <= max_gap:
@@ -137,46 +196,40 @@ def snap(field: ContactField, verts: np.ndarray, faces: np.ndarray, max_gap: flo
             if g2 <= 1.0 and ov <= max_overlap:
                 part, gap, move = moved, g2, k
                 break
-    solid = part
-    if extra is not None:
-        part = part | shifted(extra, move)
-    pieces = detached_pieces(field, part)
-    if pieces and gap <= 1.0:
-        k, pieces = attach_pieces(field, part, max_gap, max_overlap, pieces, solid)
+    pieces = (mesh_pieces(verts, faces, res, unmoved).moved(move, res) if shell
+              else grid_pieces(part))
+    left = detached_pieces(field, pieces)
+    if left and gap <= 1.0:
+        k, left = attach_pieces(field, pieces, max_gap, max_overlap, left)
         move = move + k
-    return Snap(move / res, gap, pieces)
+    return Snap(move / res, gap, left)
 
 
-def attach_pieces(field: ContactField, part: np.ndarray, max_gap: float, max_overlap: float,
-                  pieces: int, solid: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+def attach_pieces(field: ContactField, part: np.ndarray | Pieces, max_gap: float,
+                  max_overlap: float, pieces: int) -> tuple[np.ndarray, int]:
     """(whole-voxel shift, detached pieces after it): the shortest shift within ``max_gap``
     that leaves the fewest pieces of a touching part detached, overlapping the assembly by at
     most ``max_overlap``. Why: a set of legs touches the seat with one leg while the others
-    stop 2-3 voxels short of it; the gap snap sees only the nearest leg. ``solid`` (a subset
-    of ``part``: its solid grid when ``part`` has surface cells too) is what must touch and
-    what the overlap is judged on, as the positioning check judges; pieces count on ``part``."""
-    res = part.shape[0]
-    lab, n = ndimage.label(part, np.ones((3, 3, 3)))
-    cells = np.argwhere(part)
-    ids = lab[part] - 1
-    judged = solid[part] if solid is not None and solid.any() else np.ones(len(cells), bool)
+    stop 2-3 voxels short of it; the gap snap sees only the nearest leg. The solid cells are
+    what must touch and what the overlap is judged on, as the positioning check judges; a
+    ``Pieces``' surface cells only count pieces."""
+    ps = grid_pieces(part) if isinstance(part, np.ndarray) else part
+    res = field.grid.shape[0]
+    judged = ps.judged if ps.judged.any() else np.ones(len(ps.cells), bool)
     r = int(np.floor(max_gap))
     steps = np.array([(x, y, z) for x in range(-r, r + 1) for y in range(-r, r + 1)
                       for z in range(-r, r + 1) if 0 < x * x + y * y + z * z <= max_gap ** 2])
     steps = steps[np.argsort((steps ** 2).sum(1), kind="stable")]
     best, best_k = pieces, np.zeros(3, np.int64)
     for k in steps:
-        c = cells + k
-        keep = ((c >= 0) & (c < res)).all(1)
-        if not keep.all():
+        c = ps.cells + k
+        if not ((c >= 0) & (c < res)).all():
             continue  # part of it would leave the box
         d = field.distance[c[:, 0], c[:, 1], c[:, 2]]
         dj = d[judged]
         if (dj == 0).sum() > max_overlap * len(dj) or dj.min() > 1.0:
             continue
-        near = np.full(n, np.inf)
-        np.minimum.at(near, ids, d)
-        left = int((near > 1.0).sum())
+        left = _left(d, ps)
         if left < best:
             best, best_k = left, k.astype(np.int64)
             if best == 0:

@@ -26,11 +26,13 @@ class FilterConfig:
     # assembly is moved onto it, if it then overlaps by at most snap_overlap. 0 disables.
     snap_voxels: float = 4.0
     snap_overlap: float = 0.10
-    # The snap counts a part's pieces on its solid grid plus the cells its surface passes
-    # through: a bar thinner than a voxel holds no voxel centre, so on the solid grid alone
+    # The snap counts a part's pieces as its mesh's connected surfaces, each the cells it
+    # passes through: a bar thinner than a voxel holds no voxel centre, so on the solid grid
     # stretchers and spokes broke legs into pieces "touching nothing", and rounds held those
-    # legs back (docs/RESULTS.md, sessions 32-34). The gap and the move stay on the solid grid,
-    # as the evaluation's positioning check judges. False: pieces on the solid grid too.
+    # legs back (docs/RESULTS.md, sessions 32-34); and cells 26-adjacent across a gap under a
+    # voxel joined an arm's rest to a post it floats above (session 35). The gap and the move
+    # stay on the solid grid, as the evaluation's positioning check judges. False: pieces on
+    # the solid grid.
     contact_shell: bool = True
 
     def contact_reach(self) -> int:
