@@ -1084,7 +1084,6 @@ def merge_seeds(full: dict, seeds: dict, seeds_command: str) -> dict:
     return out
 
 
-
 def command_line(args) -> str:
     parts = ["python -m weights_tools evaluate", f"--category {args.category}",
              f"--weights {args.weights}", f"--data {args.data}"]
