@@ -280,6 +280,11 @@ def test_merge_seeds_refuses_another_dataset_or_engine():
                        "cmd2")
     assert m2["seeds_commands"] == {"cimle": "cmd", "cgan": "cmd2"}
     assert m2["synthesis"]["cimle"]["seeds"] == {"offsets": [0, 1000]}
+    # a JSON from before per-PSN merges names one command for every PSN with a spread
+    old = {**m, "seeds_command": "old"}
+    del old["seeds_commands"]
+    m3 = E.merge_seeds(old, {**seeds, "synthesis": {"cgan": {**row, "seeds": {}}}}, "cmd3")
+    assert m3["seeds_commands"] == {"cimle": "old", "cgan": "cmd3"} and "seeds_command" not in m3
     assert "seeds" not in full["synthesis"]["cimle"]  # the input is left as it was
     with pytest.raises(ValueError, match="dataset_hash"):
         E.merge_seeds({**full, "dataset_hash": "other"}, seeds, "cmd")
