@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from diverse_parts.engine.extract import evaluate_coarse_to_fine, extract_part_mesh
-from diverse_parts.engine.meshing import is_watertight
+from diverse_parts.engine.meshing import is_watertight, mesh_components
 from diverse_parts.engine.voxelize import voxel_centers
 
 
@@ -81,17 +81,6 @@ def chair_with_speck_field(p):
             d = np.minimum(d, _box_sdf(p, (cx, cy, -0.21), (0.05, 0.05, 0.19)))
     d = np.minimum(d, _box_sdf(p, (0.28125, 0.28125, 0.34375), (0.03, 0.03, 0.03)))
     return soft(d, 0.005)
-
-
-def mesh_components(verts, faces):
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    adj = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
-                     shape=(len(verts), len(verts)))
-    n, labels = connected_components(adj, directed=False)
-    return n, labels
 
 
 def test_floating_speck_dropped_legs_kept():

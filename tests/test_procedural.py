@@ -2,10 +2,9 @@
 
 import numpy as np
 import pytest
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from diverse_parts.engine.meshing import mesh_components
 from weights_tools.procedural import CATEGORIES, generate, generate_many
 from weights_tools.procedural import primitives as pm
 from weights_tools.shapes import LABELS
@@ -17,14 +16,6 @@ N_VARIETY = 200
 @pytest.fixture(scope="module")
 def many():
     return {c: generate_many(c, N_VARIETY, 123) for c in CATEGORIES}
-
-
-def _components(verts, faces):
-    n = len(verts)
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    _, lab = connected_components(g, directed=False)
-    return lab
 
 
 def assert_closed(verts, faces, what):
@@ -40,7 +31,7 @@ def assert_closed(verts, faces, what):
     area = np.linalg.norm(np.cross(b - a, c - a), axis=1) / 2
     scale = np.ptp(verts, axis=0).max()
     assert area.min() > 1e-9 * scale ** 2, f"{what}: degenerate triangle"
-    lab = _components(verts, faces)
+    lab = mesh_components(verts, faces)[1]
     flab = lab[faces[:, 0]]
     for k in np.unique(lab):
         vol = pm.signed_volume(verts, faces[flab == k])

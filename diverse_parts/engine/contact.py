@@ -15,9 +15,8 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
+from .meshing import mesh_components
 from .voxelize import VoxelizeError, voxelize
 
 BOX = ((-0.5,) * 3, (0.5,) * 3)
@@ -127,17 +126,14 @@ def mesh_pieces(verts: np.ndarray, faces: np.ndarray, res: int,
     v, f = np.asarray(verts, np.float64), np.asarray(faces, np.int64)
     solid = box_grid(v, f, res) if solid is None else solid
     cells, ids = [np.argwhere(solid)], [np.full(int(solid.sum()), -1, np.int64)]
-    n = 0
-    if len(f):
-        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-        graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v)))
-        flab = connected_components(graph, directed=False)[1][f[:, 0]]
-        for n, piece in enumerate(np.unique(flab), 1):
-            cells.append(np.argwhere(surface_cells(v, f[flab == piece], res)))
-            ids.append(np.full(len(cells[-1]), n - 1, np.int64))
+    flab = mesh_components(v, f)[1][f[:, 0]] if len(f) else np.zeros(0, np.int64)
+    pieces = np.unique(flab)  # components with triangles (unused vertices are none)
+    for i, piece in enumerate(pieces):
+        cells.append(np.argwhere(surface_cells(v, f[flab == piece], res)))
+        ids.append(np.full(len(cells[-1]), i, np.int64))
     judged = np.zeros(sum(map(len, ids)), bool)
     judged[:len(ids[0])] = True
-    return Pieces(np.concatenate(cells), np.concatenate(ids), judged, n)
+    return Pieces(np.concatenate(cells), np.concatenate(ids), judged, len(pieces))
 
 
 def detached_pieces(field: ContactField, part: np.ndarray | Pieces) -> int:

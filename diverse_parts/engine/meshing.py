@@ -8,6 +8,8 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from skimage.measure import marching_cubes
 
 
@@ -61,3 +63,14 @@ def is_watertight(faces: np.ndarray) -> bool:
     if (counts != 1).any():
         return False
     return bool(np.isin(reverse, uniq).all())
+
+
+def mesh_components(verts: np.ndarray, faces: np.ndarray) -> tuple[int, np.ndarray]:
+    """(number of connected components, component of each vertex): vertices joined by the
+    triangles' edges. Vertices no triangle uses are components of their own."""
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(verts)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])  # two edges connect a triangle
+    graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    k, labels = connected_components(graph, directed=False)
+    return int(k), labels
