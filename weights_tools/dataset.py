@@ -22,6 +22,7 @@ import numpy as np
 
 from diverse_parts.engine.voxelize import VoxelizeError, voxelize
 
+from .disjoint import PartSwallowed, disjoint_parts
 from .shapes import LABELS, Shape
 
 SURFACE_POINTS = 2048
@@ -165,8 +166,10 @@ def subvoxel_counts(fine: np.ndarray) -> np.ndarray:
 
 
 def process_shape(shape: Shape, labels: Sequence[str], resolution: int, samples: int,
-                  seed: int, index: int, warn: list[str]) -> ShapeRecord:
-    """One Shape -> ShapeRecord in our frames; raises ShapeSkipped with a reason."""
+                  seed: int, index: int, warn: list[str], disjoint: bool = False) -> ShapeRecord:
+    """One Shape -> ShapeRecord in our frames; raises ShapeSkipped with a reason.
+    ``disjoint``: cut each part out of the parts whose labels come before its own
+    (``weights_tools.disjoint``), so that no two parts share a voxel, as in the paper's data."""
     if len(shape.parts) < 2:
         raise ShapeSkipped(f"shape {shape.name!r}: has {len(shape.parts)} part(s); at least 2 "
                            "are needed (the model learns part pairs)")
@@ -185,10 +188,16 @@ def process_shape(shape: Shape, labels: Sequence[str], resolution: int, samples:
     if extent <= 0:
         raise ShapeSkipped(f"shape {shape.name!r}: has zero size")
     centre = (lo + hi) / 2
+    meshes = [((np.asarray(p.verts, np.float64) - centre) / extent,  # shape frame
+               np.asarray(p.faces, np.int64)) for p in shape.parts]
+    if disjoint:
+        try:
+            meshes = disjoint_parts(meshes, [label_index[p.label] for p in shape.parts],
+                                    FINE_RESOLUTION)
+        except PartSwallowed as e:
+            raise ShapeSkipped(f"shape {shape.name!r}: {e}") from None
     parts: list[PartRecord] = []
-    for j, p in enumerate(shape.parts):
-        x = (np.asarray(p.verts, np.float64) - centre) / extent  # shape frame
-        faces = np.asarray(p.faces, np.int64)
+    for j, (p, (x, faces)) in enumerate(zip(shape.parts, meshes)):
         plo, phi = x.min(0), x.max(0)
         s = float((phi - plo).max())
         t = (plo + phi) / 2
@@ -220,9 +229,10 @@ def process_shape(shape: Shape, labels: Sequence[str], resolution: int, samples:
 def preprocess(shapes: Iterable[Shape], category: str, out_dir: str | Path, resolution: int = 64,
                samples: int = 8192, seed: int = 0, source: str = "procedural",
                progress: bool = True, labels: Sequence[str] | None = None,
-               warnings: Sequence[str] = ()) -> DatasetSummary:
+               warnings: Sequence[str] = (), disjoint: bool = False) -> DatasetSummary:
     """Labelled shapes -> dataset directory (CONVENTIONS.md). Bad shapes are skipped with a
-    warning naming them; the summary lists the warnings (also printed)."""
+    warning naming them; the summary lists the warnings (also printed). ``disjoint``: no two
+    parts share a voxel (``process_shape``); recorded as "disjoint" in meta.json."""
     from tqdm import tqdm
 
     t0 = time.perf_counter()
@@ -233,11 +243,12 @@ def preprocess(shapes: Iterable[Shape], category: str, out_dir: str | Path, reso
     for i, shape in enumerate(tqdm(shapes, desc=f"preprocess {category}", unit="shape",
                                    disable=not progress, file=sys.stderr)):
         try:
-            records.append(process_shape(shape, labels, resolution, samples, seed, i, warn))
+            records.append(process_shape(shape, labels, resolution, samples, seed, i, warn,
+                                         disjoint))
         except ShapeSkipped as e:
             warn.append(f"skipped {e}")
     return write_dataset(records, category, labels, out_dir, resolution, samples, seed, source,
-                         warn, t0)
+                         warn, t0, extra_meta={"disjoint": True} if disjoint else None)
 
 
 # ----------------------------------------------------------------------------- writing

@@ -23,6 +23,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory, e.g. data/chair")
     p.add_argument("--resolution", type=int, default=64)
     p.add_argument("--samples", type=int, default=8192, help="occupancy samples per part")
+    p.add_argument("--disjoint", action="store_true",
+                   help="cut each part out of the parts whose labels come before its own, so "
+                        "no two parts share a voxel, as in the paper's (PQ-NET) data")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -45,6 +48,8 @@ def main(argv: list[str]) -> int:
         p.error(f"input not found: {imported}")
     if a.collection and not a.from_blend:
         p.error("--collection only applies with --from-blend")
+    if a.disjoint and a.from_pqnet:
+        p.error("--disjoint: PQ-NET parts are cut from one labelled grid, so disjoint already")
     from .dataset import DatasetError, load_dataset, preprocess, round_trip_iou
 
     kw = dict(resolution=a.resolution, samples=a.samples, seed=a.seed,
@@ -55,15 +60,17 @@ def main(argv: list[str]) -> int:
             summary = import_pqnet(a.from_pqnet, a.out, category=a.category, **kw)
         elif a.from_obj:
             from .importers.obj_groups import import_obj_dir
-            summary = import_obj_dir(a.from_obj, a.out, category=a.category, **kw)
+            summary = import_obj_dir(a.from_obj, a.out, category=a.category,
+                                     disjoint=a.disjoint, **kw)
         elif a.from_blend:
             from .importers.blend_collections import import_blend
             summary = import_blend(a.from_blend, a.out, category=a.category,
-                                   collection=a.collection, **kw)
+                                   collection=a.collection, disjoint=a.disjoint, **kw)
         else:
             from .procedural import generate_many
             shapes = generate_many(a.category, a.count, a.seed)
-            summary = preprocess(shapes, a.category, a.out, source="procedural", **kw)
+            summary = preprocess(shapes, a.category, a.out, source="procedural",
+                                 disjoint=a.disjoint, **kw)
     except (DatasetError, OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
