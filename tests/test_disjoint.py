@@ -1,5 +1,5 @@
 """Disjoint parts (the paper's data: one part per voxel): what a part keeps of itself, what the
-dataset stores, and the evaluation's overlap on it."""
+dataset stores, and how far its necks overlap their bodies in the shape grid."""
 from __future__ import annotations
 
 import numpy as np

@@ -5,8 +5,8 @@ PQ-NET's format, the paper's data, cuts its parts out of one labelled shape grid
 PartNet fixtures in ``../shared/data`` show it), so its parts never pass into each other.
 Procedural parts are unions of primitives that do: a guitar neck's heel is sunk into the body,
 and a wing's root lies inside the fuselage. The evaluation's positioning count (the placed part
-overlaps the rest by at most 10 % of its volume) assumes the paper's kind: real airplane and
-guitar parts of ours fail it 2-3 times in 4 (docs/RESULTS.md).
+overlaps the rest by at most 10 % of its volume) assumes the paper's kind: our real parts
+fail it 1.1 (guitar) and 2.4 (airplane) times in 4 (docs/RESULTS.md, session 36).
 
 ``disjoint_parts`` gives each part only what lies outside every part ranked before it (by label
 order: a body keeps the neck's heel, a neck the head's overlap). The shape's union is unchanged;
