@@ -511,6 +511,28 @@ def test_update_manifest_writes_the_dataset_summary_before_the_rounds_read_it(ds
     assert fresh["part_overlap"] and all(0 <= v <= 1 for v in fresh["part_overlap"].values())
 
 
+def test_update_manifest_shows_the_written_figures_in_the_report_column(tmp_path):
+    """Models measured and written in one run: the report's "bundle manifest" column shows the
+    manifest as written, not as it was before (session 37's airplane block showed the stale one)."""
+    import shutil
+    from types import SimpleNamespace
+
+    bundle = tmp_path / "guitar"
+    shutil.copytree(ROOT / "diverse_parts" / "weights" / "guitar", bundle)
+    man = json.loads((bundle / "manifest.json").read_text())
+    session = SimpleNamespace(manifest=man, bundle=bundle)
+    mm = {k: man["metrics"][k] for k in E.MODEL_KEYS if k in man["metrics"]}
+    mm["pcn_iou"] = 0.123  # a re-measured figure
+    mm["manifest"] = E.manifest_numbers(man)
+    assert mm["manifest"]["pcn_iou"] != 0.123
+    ds = SimpleNamespace(meta={"hash": man["dataset_hash"]})
+    figures = {"label_frequency": man["dataset"]["label_frequency"]}  # as they are
+    E.update_manifest(session, mm, "evaluate --update-manifest", ds, figures=figures)
+    assert json.loads((bundle / "manifest.json").read_text())["metrics"]["pcn_iou"] == 0.123
+    assert mm["manifest"]["pcn_iou"] == 0.123
+    assert mm["manifest"]["decoder_iou"] == man["metrics"]["decoder_iou"]
+
+
 def test_label_order_is_read_off_the_training_split(ds):
     """The box chairs have their back above the seat above the legs in every shape; a rule
     needs enough shapes that have both labels."""

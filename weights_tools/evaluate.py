@@ -638,9 +638,14 @@ def model_metrics(session, ds) -> dict:
     priors = _voxel_priors(ae, z, "cpu") if dec.cfg.voxel_prior else None
     out["decoder_iou"] = evaluate_decoder(dec, z, data, data.test, "cpu", priors=priors)
     out["decoder_iou_parts"] = int(len(data.test))
-    out["manifest"] = {k: v for k, v in session.manifest.get("metrics", {}).items()
-                       if isinstance(v, (int, float))}
+    out["manifest"] = manifest_numbers(session.manifest)
     return out
+
+
+def manifest_numbers(manifest: dict) -> dict:
+    """The numeric model figures a bundle's manifest claims (the report's "bundle manifest"
+    column)."""
+    return {k: v for k, v in manifest.get("metrics", {}).items() if isinstance(v, (int, float))}
 
 
 MODEL_KEYS = ("pcn_iou", "decoder_iou", "decoder_iou_parts", "placement_translation_error",
@@ -664,7 +669,7 @@ def dataset_summary_stale(session, figures: dict) -> bool:
 def update_manifest(session, mm: dict | None, command: str, ds, figures: dict | None = None
                     ) -> None:
     """Write re-measured model figures (``mm``, the models section; None when it did not run)
-    into the bundle's manifest "metrics", and the training split's label frequencies into its
+    into the bundle's manifest "metrics" (and into ``mm["manifest"]``), and the training split's label frequencies into its
     "dataset" (what automated synthesis plans label sets from). Weights untouched; the file
     table is rebuilt and verified by load_bundle. Only from the dataset the bundle was trained
     on: its test split is what the manifest's figures mean. ``figures``: the dataset's
@@ -688,6 +693,8 @@ def update_manifest(session, mm: dict | None, command: str, ds, figures: dict | 
         man["metrics_remeasured"] = {"keys": list(keys), "command": command}
     session.manifest = engine_weights.write_manifest(session.bundle, man)
     engine_weights.load_bundle(session.bundle)
+    if mm is not None:  # the report's manifest column shows what the bundle now claims
+        mm["manifest"] = manifest_numbers(session.manifest)
 
 
 def load_aware_localizer(session):
