@@ -1,7 +1,7 @@
 """What one PSN's part costs a whole shape: reroll one label on real shapes and score them.
 
 ``python -m weights_tools reroll-check --category airplane --weights diverse_parts/weights/airplane
---data data/airplane --psn cddpm --json out/reroll_airplane.json``
+--data data/airplane_dj --psn cddpm --json out/reroll_airplane.json``
 
 For every training shape and every label, the shape's part of that label is replaced by one
 suggestion of the PSN given the shape's other, real parts (the add-on's "reroll one part", as a
