@@ -671,10 +671,9 @@ def update_manifest(session, mm: dict | None, command: str, ds, figures: dict | 
     """Write re-measured model figures (``mm``, the models section; None when it did not run)
     into the bundle's manifest "metrics" (and into ``mm["manifest"]``), and the training split's
     label frequencies into its "dataset" (what automated synthesis plans label sets from).
-    Weights untouched; the file
-    table is rebuilt and verified by load_bundle. Only from the dataset the bundle was trained
-    on: its test split is what the manifest's figures mean. ``figures``: the dataset's
-    ``train.dataset_figures``, when the caller has them already."""
+    Weights untouched; the file table is rebuilt and verified by load_bundle. Only from the
+    dataset the bundle was trained on: its test split is what the manifest's figures mean.
+    ``figures``: the dataset's ``train.dataset_figures``, when the caller has them already."""
     from .train import dataset_figures
 
     want, dataset_hash = session.manifest.get("dataset_hash"), ds.meta.get("hash")
