@@ -276,3 +276,32 @@ def test_candidates_are_sharpened_by_the_psns_factor(session):
         assert mid(z) < mid(raw)
     finally:
         psn.config.sharpen = old
+
+
+def test_candidates_move_towards_the_nearest_real_part_by_the_bank_pull(session):
+    """With ``bank_pull`` a, each (sharpened) candidate moves the share a of the way to the
+    nearest bank code of the label the classifier gives it; 0 leaves it as sampled. So its
+    distance to that label's real parts shrinks at least by the factor 1 - a."""
+    import torch
+
+    from diverse_parts.engine import pipeline
+
+    models = session.models
+    bank = models.part_bank
+    cond = pipeline.condition_on(models, Assembly([seat()]))
+    psn = models.psns["cddpm"]
+    old = psn.config.bank_pull
+    try:
+        draw = lambda: pipeline.sample_candidates(  # noqa: E731
+            models, "cddpm", cond.y, 32, torch.Generator().manual_seed(0))
+        psn.config.bank_pull = 0.0
+        raw = draw()
+        labels = models.classifier(raw).argmax(1).numpy()
+        d_raw, near = bank.nearest(raw, labels)
+        psn.config.bank_pull = 0.5
+        pulled = draw()
+        assert torch.allclose(pulled, raw + 0.5 * (near - raw), atol=1e-6)
+        d_pulled = bank.distance(pulled, labels)
+        assert (d_pulled <= 0.5 * d_raw + 1e-6).all() and d_pulled.mean() < d_raw.mean()
+    finally:
+        psn.config.bank_pull = old

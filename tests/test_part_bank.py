@@ -39,6 +39,22 @@ def test_distance_is_to_the_nearest_code_of_the_same_label_only():
     assert np.isinf(bank.distance(far, [5])[0])
 
 
+def test_nearest_returns_the_closest_code_of_the_same_label():
+    bank, codes, _ = two_label_bank()
+    probe = np.full((2, 8), 0.5)
+    d, near = bank.nearest(probe, [0, 1])
+    stored = bank.codes.numpy()
+    for k, lb in enumerate((0, 1)):
+        own = stored[bank.label.numpy() == lb]
+        j = np.linalg.norm(own - probe[k], axis=1).argmin()
+        np.testing.assert_allclose(near[k].numpy(), own[j])
+        assert d[k] == pytest.approx(np.linalg.norm(own[j] - probe[k]) / np.sqrt(8), rel=1e-5)
+    np.testing.assert_array_equal(d, bank.distance(probe, [0, 1]))
+    # no code of that label: the probe comes back as it is
+    d, near = bank.nearest(probe[:1], [5])
+    assert np.isinf(d[0]) and torch.equal(near, torch.as_tensor(probe[:1], dtype=torch.float32))
+
+
 def test_threshold_is_the_held_out_percentile_with_a_floor():
     bank, _, _ = two_label_bank()
     loose = two_label_bank(percentile=99.0)[0]

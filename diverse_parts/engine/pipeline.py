@@ -221,7 +221,12 @@ def sample_candidates(models: Models, model: str, y: torch.Tensor, m: int,
                             f"{', '.join(sorted(models.psns))}")
     psn = models.psns[model]
     z = psn.sample(y, m, generator)[0].clamp(0.0, 1.0)
-    return sharpen_codes(z, getattr(psn.config, "sharpen", 1.0))
+    z = sharpen_codes(z, getattr(psn.config, "sharpen", 1.0))
+    pull = float(getattr(psn.config, "bank_pull", 0.0))
+    if pull > 0 and models.part_bank is not None:
+        labels = models.classifier(z).argmax(1).numpy()
+        z = z + pull * (models.part_bank.nearest(z, labels)[1] - z)
+    return z
 
 
 @torch.no_grad()

@@ -54,19 +54,28 @@ class PartCodeBank(nn.Module):
         return self.codes_u8.float() / 255.0
 
     @torch.no_grad()
-    def distance(self, z: torch.Tensor | np.ndarray, labels: np.ndarray) -> np.ndarray:
-        """[m] per-dimension RMS distance of each code ``z[k]`` to the nearest bank code of
-        label ``labels[k]`` (inf for a label the bank has no code of)."""
+    def nearest(self, z: torch.Tensor | np.ndarray, labels: np.ndarray
+                ) -> tuple[np.ndarray, torch.Tensor]:
+        """Per code ``z[k]``: the per-dimension RMS distance to the nearest bank code of label
+        ``labels[k]`` (inf for a label the bank has no code of) and that code (``z[k]`` itself
+        where there is none)."""
         z = torch.as_tensor(np.asarray(z), dtype=torch.float32)
         labels = np.asarray(labels, dtype=np.int64)
         codes, bank_label = self.codes, self.label.numpy().astype(np.int64)
-        out = np.full(len(z), np.inf)
+        out, near = np.full(len(z), np.inf), z.clone()
         for lb in np.unique(labels):
             rows, pool = labels == lb, bank_label == lb
             if pool.any():
-                d = torch.cdist(z[torch.as_tensor(rows)], codes[torch.as_tensor(pool)])
-                out[rows] = (d.min(1).values / np.sqrt(z.shape[1])).numpy()
-        return out
+                own = codes[torch.as_tensor(pool)]
+                d = torch.cdist(z[torch.as_tensor(rows)], own).min(1)
+                out[rows] = (d.values / np.sqrt(z.shape[1])).numpy()
+                near[torch.as_tensor(rows)] = own[d.indices]
+        return out, near
+
+    def distance(self, z: torch.Tensor | np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """[m] per-dimension RMS distance of each code ``z[k]`` to the nearest bank code of
+        label ``labels[k]`` (inf for a label the bank has no code of)."""
+        return self.nearest(z, labels)[0]
 
     def plausible(self, z: torch.Tensor | np.ndarray, labels: np.ndarray) -> np.ndarray:
         """[m] bool: within the threshold of its label (a label without one: plausible)."""

@@ -53,6 +53,9 @@ class PSNConfig(ConfigBase):
     # sampled codes are pushed towards 0 and 1 by this factor in logit space (1: as sampled):
     # the encoder's codes are near-binary, a PSN's samples hedge between the corners
     sharpen: float = 1.0
+    # after sharpening, each code moves this share of the way to the nearest real part code of
+    # its label (the bundle's part bank; 0: as sampled): samples lie off the real parts
+    bank_pull: float = 0.0
 
 
 class PSNBase(nn.Module):
