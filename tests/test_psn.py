@@ -347,3 +347,29 @@ def test_a_calibrated_factor_ships_without_changing_where_the_model_learned(tmp_
     assert man["dataset"].get("models_from", {}) == before["dataset"].get("models_from", {})
     loaded = weights.load_bundle(bundle)["modules"]
     assert loaded["psn_cimle"].config.sharpen == 2.0 and loaded["psn_cddpm"].config.sharpen == 1.5
+
+
+def test_export_set_changes_a_shipped_models_setting_and_nothing_else(tmp_path, capsys):
+    """export --set psn_cimle.bank_pull=0.3: that model's JSON and the manifest change, every
+    weights file stays byte for byte, and the bundle loads with the new value. A model or a field
+    the bundle lacks is refused before anything is written."""
+    import shutil
+
+    from diverse_parts.engine.session import Session
+    from weights_tools import export
+
+    bundle = tmp_path / "chair"
+    shutil.copytree(Session("chair").bundle, bundle)
+    before = {p.name: p.read_bytes() for p in bundle.iterdir()}
+    assert export.main(["--out", str(bundle), "--set", "psn_cimle.bank_pull=0.3",
+                        "--set", "psn_cddpm.sharpen=1.5"]) == 0
+    assert "bank_pull" in capsys.readouterr().out
+    after = {p.name: p.read_bytes() for p in bundle.iterdir()}
+    changed = {n for n in before if before[n] != after[n]}
+    assert changed == {"psn_cimle.json", "psn_cddpm.json", weights.MANIFEST}
+    loaded = weights.load_bundle(bundle)["modules"]
+    assert loaded["psn_cimle"].config.bank_pull == 0.3 and loaded["psn_cddpm"].config.sharpen == 1.5
+    for bad in ("psn_cimle.bank_pul=0.3", "psn_none.sharpen=2", "psn_cimle=0.3"):
+        with pytest.raises(SystemExit):
+            export.main(["--out", str(bundle), "--set", bad])
+        assert {p.name: p.read_bytes() for p in bundle.iterdir()} == after

@@ -1,7 +1,8 @@
 """``python -m weights_tools export --run runs/chair --out diverse_parts/weights/chair``.
 
 (``--dataset-figures data/chair --out diverse_parts/weights/chair`` adds the dataset figures a
-shipped bundle's manifest lacks, see ``add_dataset_figures``.)
+shipped bundle's manifest lacks, see ``add_dataset_figures``; ``--set psn_cimle.bank_pull=0.5
+--out diverse_parts/weights/chair`` sets a sampling setting, see ``set_fields``.)
 
 Copies every model a run holds in ``<run>/weights`` (pcn, localizer, localizer_geometry_only,
 decoder, psn_*, classifier, ...), each verified (sha256, rebuilt from its config) and copied
@@ -182,6 +183,50 @@ def _add_to_bundle(run: Path, bundle: Path, name: str, stage: str) -> dict:
     return _write_checked_manifest(bundle, info)
 
 
+def set_fields(bundle: str | Path, items: list[str]) -> dict:
+    """Set config fields of a shipped bundle's models, ``NAME.FIELD=VALUE`` each (the value
+    read as JSON, else kept as text), and rewrite its manifest: for sampling settings fixed
+    after training, such as a PSN's ``bank_pull``. The weights stay as they are. A model or a
+    field the bundle lacks is an error before anything is written; a bundle that no longer
+    loads afterwards is put back as it was."""
+    import dataclasses
+
+    bundle = Path(bundle)
+    weights.load_bundle(bundle)  # only a bundle that verifies is changed
+    changes: dict[str, dict] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        name, dot, field = key.partition(".")
+        if not (eq and dot and field):
+            raise SystemExit(f"--set {item!r}: expected NAME.FIELD=VALUE, e.g. "
+                             f"psn_cimle.bank_pull=0.5")
+        if not (bundle / f"{name}.json").is_file():
+            raise SystemExit(f"--set {item!r}: {bundle} has no model {name!r}")
+        known = json.loads((bundle / f"{name}.json").read_text()).get("config", {})
+        cls = type(weights.load_module(bundle, name).config)
+        if field not in known and field not in {f.name for f in dataclasses.fields(cls)}:
+            raise SystemExit(f"--set {item!r}: {name}'s config has no field {field!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        changes.setdefault(name, {})[field] = value
+    touched = [bundle / weights.MANIFEST] + [bundle / f"{n}.json" for n in changes]
+    before = {p: p.read_bytes() for p in touched}
+    try:
+        for name, cfg in changes.items():
+            weights.update_record(bundle, name, config=cfg)
+        info = json.loads((bundle / weights.MANIFEST).read_text())
+        info = {k: v for k, v in info.items() if k not in ("models", "files", "bytes")}
+        man = _write_checked_manifest(bundle, info)
+    except BaseException:
+        for p, data in before.items():
+            p.write_bytes(data)
+        raise
+    man["set"] = changes
+    return man
+
+
 def add_dataset_figures(bundle: str | Path, data: str | Path) -> dict:
     """Add to a bundle's manifest the dataset figures (``train.dataset_figures``) it lacks,
     computed on the training split of ``data``, which must be of the bundle's category; figures
@@ -224,7 +269,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--dataset-figures", default=None, metavar="DATA",
                     help="add the dataset figures bundle --out lacks, from dataset DATA "
                          "(its training split; same category); no --run")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME.FIELD=VALUE",
+                    help="set a config field of bundle --out's model NAME (repeatable), e.g. "
+                         "psn_cimle.bank_pull=0.5; weights unchanged; no --run")
     a = ap.parse_args(argv)
+    if a.set:
+        man = set_fields(a.out, a.set)
+        print(f"set {json.dumps(man['set'])} in {a.out}")
+        return 0
     if a.dataset_figures:
         man = add_dataset_figures(a.out, a.dataset_figures)
         print(f"added {', '.join(man['added']) or 'nothing'} to {a.out}'s dataset summary")
