@@ -191,25 +191,20 @@ def set_fields(bundle: str | Path, items: list[str]) -> dict:
     loads afterwards is put back as it was."""
     import dataclasses
 
+    from .train import parse_setting
+
     bundle = Path(bundle)
     weights.load_bundle(bundle)  # only a bundle that verifies is changed
     changes: dict[str, dict] = {}
     for item in items:
-        key, eq, text = item.partition("=")
-        name, dot, field = key.partition(".")
-        if not (eq and dot and field):
-            raise SystemExit(f"--set {item!r}: expected NAME.FIELD=VALUE, e.g. "
-                             f"psn_cimle.bank_pull=0.5")
+        name, field, value = parse_setting(item, "--set", "NAME.FIELD=VALUE",
+                                          "psn_cimle.bank_pull=0.5")
         if not (bundle / f"{name}.json").is_file():
             raise SystemExit(f"--set {item!r}: {bundle} has no model {name!r}")
         known = json.loads((bundle / f"{name}.json").read_text()).get("config", {})
         cls = type(weights.load_module(bundle, name).config)
         if field not in known and field not in {f.name for f in dataclasses.fields(cls)}:
             raise SystemExit(f"--set {item!r}: {name}'s config has no field {field!r}")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
         changes.setdefault(name, {})[field] = value
     touched = [bundle / weights.MANIFEST] + [bundle / f"{n}.json" for n in changes]
     before = {p: p.read_bytes() for p in touched}

@@ -265,6 +265,20 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
     return results
 
 
+def parse_setting(item: str, flag: str, form: str, example: str) -> tuple[str, str, object]:
+    """``"NAME.FIELD=VALUE"`` -> (NAME, FIELD, VALUE), the value read as JSON (a number,
+    true/false) or else kept as text; a malformed item exits naming ``flag``, the ``form``
+    expected and an ``example``."""
+    key, eq, text = item.partition("=")
+    name, dot, field = key.partition(".")
+    if not (eq and dot and field):
+        raise SystemExit(f"{flag} {item!r}: expected {form}, e.g. {example}")
+    try:
+        return name, field, json.loads(text)
+    except json.JSONDecodeError:
+        return name, field, text
+
+
 def parse_psn_configs(items: list[str]) -> dict[str, dict]:
     """``["cimle.samples=16", "cddpm.lr=2e-4"]`` -> ``{"cimle": {"samples": 16}, "cddpm": {"lr":
     0.0002}}``, each value read as JSON (a number, true/false) or else kept as text; a kind or
@@ -273,16 +287,10 @@ def parse_psn_configs(items: list[str]) -> dict[str, dict]:
 
     out: dict[str, dict] = {}
     for item in items:
-        key, eq, text = item.partition("=")
-        kind, dot, field = key.partition(".")
-        if not (eq and dot and field):
-            raise SystemExit(f"--psn-config {item!r}: expected KIND.FIELD=VALUE, e.g. cimle.samples=16")
+        kind, field, value = parse_setting(item, "--psn-config", "KIND.FIELD=VALUE",
+                                          "cimle.samples=16")
         if kind not in KINDS:
             raise SystemExit(f"--psn-config {item!r}: unknown PSN kind {kind!r}; known: {', '.join(KINDS)}")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
         out.setdefault(kind, {})[field] = value
     for kind, fields in out.items():
         try:
