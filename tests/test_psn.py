@@ -318,6 +318,16 @@ def test_sharpen_is_calibrated_to_the_real_codes_and_kept_without_retraining(tmp
     assert fixed["cimle"]["skipped"] and fixed["cimle"]["sharpen"] == 3.0
     assert weights.load_module(wdir, "psn_cimle").config.sharpen == 3.0
     assert (wdir / "psn_cimle.safetensors").read_bytes() == before
+    # a bank pull is a sampling setting too: a saved one is kept as it is, a given one is set
+    weights.update_record(wdir, "psn_cimle", config={"bank_pull": 0.5})
+    kept = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, configs=cfgs,
+                     classifier=False)
+    assert kept["cimle"]["skipped"] and weights.load_module(wdir, "psn_cimle").config.bank_pull == 0.5
+    pulled = {"cimle": dict(cfgs["cimle"], bank_pull=0.25)}
+    kept = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, configs=pulled,
+                     classifier=False)
+    assert kept["cimle"]["skipped"] and weights.load_module(wdir, "psn_cimle").config.bank_pull == 0.25
+    assert (wdir / "psn_cimle.safetensors").read_bytes() == before
     with pytest.raises(FileNotFoundError, match="psn_mdn"):
         sharpen_psns(tmp_path, ds, ["mdn"], encode=encode)
     assert mid_share(torch.tensor([0.05, 0.5, 0.95, 0.2])) == 0.5

@@ -2,7 +2,7 @@
 
 (``--dataset-figures data/chair --out diverse_parts/weights/chair`` adds the dataset figures a
 shipped bundle's manifest lacks, see ``add_dataset_figures``; ``--set psn_cimle.bank_pull=0.5
---out diverse_parts/weights/chair`` sets a sampling setting, see ``set_fields``.)
+--out diverse_parts/weights/airplane`` sets a sampling setting, see ``set_fields``.)
 
 Copies every model a run holds in ``<run>/weights`` (pcn, localizer, localizer_geometry_only,
 decoder, psn_*, classifier, ...), each verified (sha256, rebuilt from its config) and copied
@@ -194,16 +194,14 @@ def set_fields(bundle: str | Path, items: list[str]) -> dict:
     from .train import parse_setting
 
     bundle = Path(bundle)
-    weights.load_bundle(bundle)  # only a bundle that verifies is changed
+    modules = weights.load_bundle(bundle)["modules"]  # only a bundle that verifies is changed
     changes: dict[str, dict] = {}
     for item in items:
         name, field, value = parse_setting(item, "--set", "NAME.FIELD=VALUE",
                                           "psn_cimle.bank_pull=0.5")
-        if not (bundle / f"{name}.json").is_file():
+        if name not in modules:
             raise SystemExit(f"--set {item!r}: {bundle} has no model {name!r}")
-        known = json.loads((bundle / f"{name}.json").read_text()).get("config", {})
-        cls = type(weights.load_module(bundle, name).config)
-        if field not in known and field not in {f.name for f in dataclasses.fields(cls)}:
+        if field not in {f.name for f in dataclasses.fields(modules[name].config)}:
             raise SystemExit(f"--set {item!r}: {name}'s config has no field {field!r}")
         changes.setdefault(name, {})[field] = value
     touched = [bundle / weights.MANIFEST] + [bundle / f"{n}.json" for n in changes]

@@ -219,6 +219,11 @@ def mid_share(z: torch.Tensor) -> float:
     return float(((z > MID[0]) & (z < MID[1])).float().mean())
 
 
+# PSNConfig fields a round samples with, not trained with: a saved PSN whose only difference
+# from the config asked for is one of these is kept, not trained again
+SAMPLING_FIELDS = ("sharpen", "bank_pull")
+
+
 @torch.no_grad()
 def calibrate_sharpen(model: PSNBase, y: torch.Tensor, z: torch.Tensor, k: int = EVAL_K,
                       seed: int = 0, max_pairs: int = EVAL_PAIRS, batch: int = 256,
@@ -287,9 +292,9 @@ def _kept(wdir: Path, name: str, codes_sha: str, config: dict | None = None) -> 
         return None
     # fields the saved file lacks were added later, with their old behaviour as the default
     saved = rec.get("config", {})
-    # the sharpen factor is set after training (calibrate_sharpen), not learned with it
+    # sampling settings are set after training (calibrate_sharpen, export --set), not learned
     changed = sorted(k for k in saved if k in (config or {}) and saved[k] != config[k]
-                     and k != "sharpen")
+                     and k not in SAMPLING_FIELDS)
     if changed:
         print(f"[psn] {name}: saved with another config ({', '.join(changed)}); training it again")
         return None
@@ -378,6 +383,9 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         sharpen = (configs or {}).get(kind, {}).get("sharpen")
         kept = None if overwrite else _kept(wdir, name, codes_sha, cfg.to_dict())
         if kept is not None:
+            pull = (configs or {}).get(kind, {}).get("bank_pull")
+            if pull is not None:  # given with --psn-config: set on the kept model
+                weights.update_record(wdir, name, config={"bank_pull": float(pull)})
             results[kind] = _resharpen(wdir, name, kept, sharpen, y_te, z_te, seed, data_hash)
             continue
         model = make_psn(kind, cfg).to(dev)
