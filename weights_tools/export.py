@@ -12,6 +12,7 @@ as the fp16 safetensors + JSON written by ``engine.weights.save_module``, and wr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 from pathlib import Path
@@ -36,9 +37,27 @@ def _run_json(run: Path, name: str) -> dict:
     return json.loads(p.read_text()) if p.is_file() else {}
 
 
+@contextlib.contextmanager
+def _put_back_on_failure(paths: list[Path]):
+    """Every file of ``paths`` as it was (or absent) if the block fails: a bundle over the size
+    limit or a model that does not load never leaves the bundle half-changed."""
+    before = {p: p.read_bytes() if p.is_file() else None for p in paths}
+    try:
+        yield
+    except BaseException:
+        for p, data in before.items():
+            if data is None:
+                p.unlink(missing_ok=True)
+            else:
+                p.write_bytes(data)
+        raise
+
+
 def _write_checked_manifest(out: Path, info: dict) -> dict:
-    """Write ``out``'s manifest from ``info``, refuse a bundle over ``MAX_BYTES`` and check that
-    it loads as the add-on will load it; the manifest gains ``bytes``."""
+    """Write ``out``'s manifest from ``info`` (its derived keys, "models", "files" and "bytes",
+    made anew), refuse a bundle over ``MAX_BYTES`` and check that it loads as the add-on will
+    load it; the manifest gains ``bytes``."""
+    info = {k: v for k, v in info.items() if k not in ("models", "files", "bytes")}
     man = weights.write_manifest(out, info)
     total = sum((out / f).stat().st_size for f in man["files"]) + (out / weights.MANIFEST
                                                                      ).stat().st_size
@@ -133,19 +152,9 @@ def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) ->
     data other than the bundle's (a dataset regenerated since, with another hash) is recorded
     under "dataset" "models_from", so the manifest never claims the bundle's data for it."""
     run, bundle = Path(run), Path(bundle)
-    # Every file the add writes, as it was: a failure (a bundle over the size limit, a model
-    # that does not load) puts them back, so the bundle is never left half-changed.
-    touched = [bundle / weights.MANIFEST, bundle / f"{name}.safetensors", bundle / f"{name}.json"]
-    before = {p: p.read_bytes() if p.is_file() else None for p in touched}
-    try:
+    with _put_back_on_failure([bundle / weights.MANIFEST, bundle / f"{name}.safetensors",
+                               bundle / f"{name}.json"]):
         return _add_to_bundle(run, bundle, name, stage)
-    except BaseException:
-        for p, data in before.items():
-            if data is None:
-                p.unlink(missing_ok=True)
-            else:
-                p.write_bytes(data)
-        raise
 
 
 def _add_to_bundle(run: Path, bundle: Path, name: str, stage: str) -> dict:
@@ -179,7 +188,6 @@ def _add_to_bundle(run: Path, bundle: Path, name: str, stage: str) -> dict:
 
         t = {**info.get("training_seconds", {}), stage: seconds}
         info["training_seconds"] = with_total(t) if "total" in t else t
-    info = {k: v for k, v in info.items() if k not in ("models", "files", "bytes")}
     return _write_checked_manifest(bundle, info)
 
 
@@ -204,18 +212,11 @@ def set_fields(bundle: str | Path, items: list[str]) -> dict:
         if field not in {f.name for f in dataclasses.fields(modules[name].config)}:
             raise SystemExit(f"--set {item!r}: {name}'s config has no field {field!r}")
         changes.setdefault(name, {})[field] = value
-    touched = [bundle / weights.MANIFEST] + [bundle / f"{n}.json" for n in changes]
-    before = {p: p.read_bytes() for p in touched}
-    try:
+    with _put_back_on_failure([bundle / weights.MANIFEST] +
+                              [bundle / f"{n}.json" for n in changes]):
         for name, cfg in changes.items():
             weights.update_record(bundle, name, config=cfg)
-        info = json.loads((bundle / weights.MANIFEST).read_text())
-        info = {k: v for k, v in info.items() if k not in ("models", "files", "bytes")}
-        man = _write_checked_manifest(bundle, info)
-    except BaseException:
-        for p, data in before.items():
-            p.write_bytes(data)
-        raise
+        man = _write_checked_manifest(bundle, json.loads((bundle / weights.MANIFEST).read_text()))
     man["set"] = changes
     return man
 
@@ -242,7 +243,6 @@ def add_dataset_figures(bundle: str | Path, data: str | Path) -> dict:
     summary.update(added)
     summary["figures_from"] = {**summary.get("figures_from", {}), **{k: source for k in added}}
     info["dataset"] = summary
-    info = {k: v for k, v in info.items() if k not in ("models", "files", "bytes")}
     man = _write_checked_manifest(bundle, info)
     man["added"] = sorted(added)
     return man
