@@ -303,5 +303,14 @@ def test_candidates_move_towards_the_nearest_real_part_by_the_bank_pull(session)
         assert torch.allclose(pulled, raw + 0.5 * (near - raw), atol=1e-6)
         d_pulled = bank.distance(pulled, labels)
         assert (d_pulled <= 0.5 * d_raw + 1e-6).all() and d_pulled.mean() < d_raw.mean()
+        # a label given its own share: its codes move by that share, the others by bank_pull
+        common = np.bincount(labels).argmax()
+        psn.config.bank_pull_by_label = {models.labels[common]: 0.0}
+        mixed = draw()
+        own = torch.as_tensor(labels == common)
+        assert own.any() and (~own).any()
+        assert torch.allclose(mixed[own], raw[own], atol=1e-6)
+        assert torch.allclose(mixed[~own], pulled[~own], atol=1e-6)
     finally:
         psn.config.bank_pull = old
+        psn.config.bank_pull_by_label = {}

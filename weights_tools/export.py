@@ -212,6 +212,17 @@ def set_fields(bundle: str | Path, items: list[str]) -> dict:
         if field not in {f.name for f in dataclasses.fields(modules[name].config)}:
             raise SystemExit(f"--set {item!r}: {name}'s config has no field {field!r}")
         changes.setdefault(name, {})[field] = value
+    labels = set(json.loads((bundle / weights.MANIFEST).read_text()).get("labels", ()))
+    for name, cfg in changes.items():
+        try:
+            dataclasses.replace(modules[name].config, **cfg)
+        except (TypeError, ValueError) as e:
+            raise SystemExit(f"--set {name}: {e}") from None
+        unknown = sorted(set(cfg.get("bank_pull_by_label", {})) - labels)
+        if unknown:
+            raise SystemExit(f"--set {name}.bank_pull_by_label: {bundle} has no label "
+                             f"{', '.join(map(repr, unknown))}; its labels: "
+                             f"{', '.join(sorted(labels))}")
     with _put_back_on_failure([bundle / weights.MANIFEST] +
                               [bundle / f"{n}.json" for n in changes]):
         for name, cfg in changes.items():

@@ -221,7 +221,7 @@ def mid_share(z: torch.Tensor) -> float:
 
 # PSNConfig fields a round samples with, not trained with: a saved PSN whose only difference
 # from the config asked for is one of these is kept, not trained again
-SAMPLING_FIELDS = ("sharpen", "bank_pull")
+SAMPLING_FIELDS = ("sharpen", "bank_pull", "bank_pull_by_label")
 
 
 @torch.no_grad()
@@ -383,9 +383,11 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         sharpen = (configs or {}).get(kind, {}).get("sharpen")
         kept = None if overwrite else _kept(wdir, name, codes_sha, cfg.to_dict())
         if kept is not None:
-            pull = (configs or {}).get(kind, {}).get("bank_pull")
-            if pull is not None:  # given with --psn-config: set on the kept model
-                weights.update_record(wdir, name, config={"bank_pull": float(pull)})
+            # a pull given with --psn-config is set on the kept model
+            pulls = {k: v for k, v in (configs or {}).get(kind, {}).items()
+                     if k in ("bank_pull", "bank_pull_by_label")}
+            if pulls:
+                weights.update_record(wdir, name, config=pulls)
             results[kind] = _resharpen(wdir, name, kept, sharpen, y_te, z_te, seed, data_hash)
             continue
         model = make_psn(kind, cfg).to(dev)

@@ -17,7 +17,7 @@ part; both are sigmoid outputs in (0, 1).
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import torch
@@ -56,6 +56,20 @@ class PSNConfig(ConfigBase):
     # after sharpening, each code moves this share of the way to the nearest real part code of
     # its label (the bundle's part bank; 0: as sampled): samples lie off the real parts
     bank_pull: float = 0.0
+    # label name -> its own pull, in place of bank_pull for the codes classified as it: a thin
+    # part (a pedestal's stem) can vanish halfway between two codes, so one label may need less
+    bank_pull_by_label: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # refused when set (--psn-config, export --set), not when the first suggestion is drawn
+        pulls = {"bank_pull": self.bank_pull}
+        if not isinstance(self.bank_pull_by_label, dict):
+            raise ValueError("bank_pull_by_label must map label names to shares, e.g. "
+                             '{"legs": 0}')
+        pulls.update({f"bank_pull_by_label[{k!r}]": v for k, v in self.bank_pull_by_label.items()})
+        for name, v in pulls.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+                raise ValueError(f"{name} must be a share between 0 and 1, not {v!r}")
 
 
 class PSNBase(nn.Module):

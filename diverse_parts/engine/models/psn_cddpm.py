@@ -41,6 +41,7 @@ class CDDPMConfig(PSNConfig):
     batch_size: int = 256
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         # refused here, before any training, rather than when the first suggestion is drawn
         if self.guidance != 1.0 and self.cond_dropout <= 0:
             raise ValueError("cDDPM guidance other than 1 needs cond_dropout > 0 in training")
