@@ -72,6 +72,14 @@ def test_reroll_check_rerolls_one_label_and_scores_like_the_training_draws(tmp_p
         assert np.array_equal(pts[k], real[k]) == (s not in with_back)
     if info["rerolled"] >= 2:
         assert info["code_spread"]["real"] > 0 and info["code_spread"]["suggested"] > 0
+    # --psn own: the round is handed each back's own code, so the suggestions' codes are the
+    # real ones; placed by the round, the shapes still differ from the real ones
+    own_pts, own_info = RC.reroll_label(session, ds, shapes, "back", RC.OWN, progress=False)
+    assert own_info["rerolled"] == len(with_back) and RC.OWN not in session.models.psns
+    assert own_info["code_spread"]["suggested"] == pytest.approx(
+        own_info["code_spread"]["real"], rel=1e-6)
+    for k, s in enumerate(shapes):
+        assert np.array_equal(own_pts[k], real[k]) == (s not in with_back)
     assert "| back rerolled |" in RC.table(r) and "| real |" in RC.table(r)
     assert "| real, every part decoded |" in RC.table(r)
     with pytest.raises(SystemExit, match="unknown label"):

@@ -14,6 +14,11 @@ are not. It also reports how widely the chosen suggestions' codes spread about t
 against the real parts' codes of the same shapes (a PSN that collapses towards typical parts
 spreads less).
 
+``--psn own`` suggests each part's own PCN code in place of a PSN's sample: the round decodes,
+places (head, sampler, refiner, snap) and meshes it as it would a suggestion, so the gap between
+its row and ``--decoded``'s is what the round's placement costs that label, and the gap between
+a PSN's row and its row what the PSN's codes cost.
+
 ``--decoded`` adds a row of the same real shapes with every part re-made from its own PCN code by
 the implicit decoder, at its true placement: the best any PSN can score through this bundle's
 decoder, so a gap between it and the real row is the decoder's, not a PSN's.
@@ -37,11 +42,30 @@ from tqdm import tqdm
 from diverse_parts.engine import pipeline
 from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
 
+from diverse_parts.engine.models.psn import make_config
+
 from .dataset import load_dataset
 from .evaluate import open_session, reference_draws, shape_points, test_points
 
 TARGET_COV = 55.0  # issue 8's COV target, for the share of draws reaching it
 N_ITEMS = 100      # test shapes, and shapes per draw, as the evaluation's synthesis
+
+
+OWN = "own"  # --psn own: each part's own code, suggested as a PSN would
+
+
+class OwnCode(torch.nn.Module):
+    """A stand-in PSN whose every sample is ``code`` (set before each round): sharpened by
+    nothing and pulled nowhere, so the round sees the real part's code as its candidates."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.config = make_config("cimle", latent_dim=dim)  # only the sampling fields are read
+        self.code = torch.zeros(dim)
+
+    def sample(self, y: torch.Tensor, n: int, generator: torch.Generator | None = None
+               ) -> torch.Tensor:
+        return self.code.expand(y.shape[0], n, -1).clone()
 
 
 def code_spread(codes: np.ndarray) -> float:
@@ -55,7 +79,22 @@ def code_spread(codes: np.ndarray) -> float:
 def reroll_label(session, ds, shapes: np.ndarray, label: str, psn: str,
                  progress: bool = True) -> tuple[list[np.ndarray], dict]:
     """Point sets of ``shapes`` with their ``label`` part rerolled (shapes without it, or with
-    nothing else to condition on, as they are), and counts plus the codes' spread."""
+    nothing else to condition on, as they are), and counts plus the codes' spread.
+
+    ``psn`` ``"own"``: each part's own code is the suggestion (``OwnCode``, set up for this
+    call only)."""
+    if psn != OWN:
+        return _reroll(session, ds, shapes, label, psn, None, progress)
+    own = session.models.psns[OWN] = OwnCode(
+        next(iter(session.models.psns.values())).config.latent_dim)
+    try:
+        return _reroll(session, ds, shapes, label, psn, own, progress)
+    finally:
+        del session.models.psns[OWN]
+
+
+def _reroll(session, ds, shapes: np.ndarray, label: str, psn: str, own: OwnCode | None,
+            progress: bool) -> tuple[list[np.ndarray], dict]:
     pts, real_z, new_z = [], [], []
     rerolled = failed = 0
     for rank, sh in enumerate(tqdm(shapes, desc=f"reroll {label}", disable=not progress)):
@@ -67,6 +106,10 @@ def reroll_label(session, ds, shapes: np.ndarray, label: str, psn: str,
             rest = [j for j in range(len(parts)) if j != i]
             asm = Assembly([PartMesh(*meshes[j], label=names[j]) for j in rest],
                            frame=Frame((0.0, 0.0, 0.0), 1.0))
+            with torch.no_grad():
+                z_real = pipeline.encode(session.models, ds.part_grids(np.array([parts[i]])))[0]
+            if own is not None:
+                own.code = z_real.clamp(0.0, 1.0)
             try:
                 sug = session.suggest(asm, n=1, model=psn, seed=rank, label=label).suggestions[0]
             except AssemblyError:
@@ -75,9 +118,7 @@ def reroll_label(session, ds, shapes: np.ndarray, label: str, psn: str,
                 meshes = [meshes[j] for j in rest] + [(sug.verts, sug.faces)]
                 rerolled += 1
                 new_z.append(sug.latent)
-                with torch.no_grad():
-                    real_z.append(pipeline.encode(session.models,
-                                                  ds.part_grids(np.array([parts[i]])))[0].numpy())
+                real_z.append(z_real.numpy())
         pts.append(shape_points(meshes, seed=rank))
     info = {"rerolled": rerolled, "failed": failed,
             "code_spread": {"real": code_spread(np.asarray(real_z)),
@@ -167,7 +208,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--category", required=True)
     p.add_argument("--weights", required=True, help="bundle folder (or a folder holding it)")
     p.add_argument("--data", required=True, help="dataset directory (weights_tools.dataset)")
-    p.add_argument("--psn", default="cddpm")
+    p.add_argument("--psn", default="cddpm",
+                   help=f"the bundle's PSN to reroll with, or {OWN!r}: each part's own code, "
+                        "placed by the round (what placement costs)")
     p.add_argument("--label", action="append", help="a label to reroll (repeatable; default all)")
     p.add_argument("--shapes", type=int, default=0, help="first N training shapes (default all)")
     p.add_argument("--n", type=int, default=N_ITEMS, help="test shapes scored against")
