@@ -56,8 +56,9 @@ class PSNConfig(ConfigBase):
     # after sharpening, each code moves this share of the way to the nearest real part code of
     # its label (the bundle's part bank; 0: as sampled): samples lie off the real parts
     bank_pull: float = 0.0
-    # label name -> its own pull, in place of bank_pull for the codes classified as it: a thin
-    # part (a pedestal's stem) can vanish halfway between two codes, so one label may need less
+    # label name -> its own pull, in place of bank_pull for the codes classified as it: where
+    # real parts decode worse than samples (the autoencoder drops some chair pedestals' thin
+    # star bases), that label may need less
     bank_pull_by_label: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
