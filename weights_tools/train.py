@@ -325,7 +325,8 @@ def main(argv: list[str]) -> int:
                          "shipped guitar's)")
     ap.add_argument("--prior-temperature", type=float, default=None, metavar="T",
                     help="prior stage: scale of the code's noise when drawing (default 1.0 for "
-                         "a mixture, 0.8 for one Gaussian)")
+                         "a mixture, 0.8 for one Gaussian; the shipped airplane's one Gaussian "
+                         "is drawn at 1.0)")
     ap.add_argument("--psn-config", action="append", default=[], metavar="KIND.FIELD=VALUE",
                     help="psn stage: override a PSN config field (repeatable), e.g. "
                          "cimle.samples=32; a saved PSN with another config is trained again")
