@@ -42,7 +42,7 @@ from tqdm import tqdm
 from diverse_parts.engine import pipeline
 from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
 
-from diverse_parts.engine.models.psn import make_config
+from diverse_parts.engine.models.psn import PSNConfig
 
 from .dataset import load_dataset
 from .evaluate import open_session, reference_draws, shape_points, test_points
@@ -60,7 +60,7 @@ class OwnCode(torch.nn.Module):
 
     def __init__(self, dim: int):
         super().__init__()
-        self.config = make_config("cimle", latent_dim=dim)  # only the sampling fields are read
+        self.config = PSNConfig(latent_dim=dim)  # sharpen 1, no pull: the code as it is
         self.code = torch.zeros(dim)
 
     def sample(self, y: torch.Tensor, n: int, generator: torch.Generator | None = None
