@@ -41,7 +41,6 @@ from tqdm import tqdm
 
 from diverse_parts.engine import pipeline
 from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
-
 from diverse_parts.engine.models.psn import PSNConfig
 
 from .dataset import load_dataset

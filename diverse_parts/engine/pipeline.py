@@ -223,7 +223,7 @@ def sample_candidates(models: Models, model: str, y: torch.Tensor, m: int,
     z = psn.sample(y, m, generator)[0].clamp(0.0, 1.0)
     z = sharpen_codes(z, getattr(psn.config, "sharpen", 1.0))
     pull = float(getattr(psn.config, "bank_pull", 0.0))
-    by_label = dict(getattr(psn.config, "bank_pull_by_label", None) or {})
+    by_label = getattr(psn.config, "bank_pull_by_label", None) or {}
     if models.part_bank is not None and (pull > 0 or any(v > 0 for v in by_label.values())):
         labels = models.classifier(z).argmax(1).numpy()
         share = torch.tensor([float(by_label.get(models.labels[lb], pull)) for lb in labels],
