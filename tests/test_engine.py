@@ -115,6 +115,33 @@ def test_initial_parts_and_synthesis(session):
     assert all(sorted(p.label for p in s.parts) == ["back", "legs", "seat"] for s in shapes)
 
 
+def test_initial_parts_move_to_real_parts_by_the_priors_bank_pull(session):
+    """A bundle whose prior has ``bank_pull`` draws initial parts that share of the way to the
+    nearest real part of their label in the bundle's part bank (at 1, onto one); the shipped
+    chair (0) draws them as before."""
+    import dataclasses
+
+    bank, prior = session.models.part_bank, session.prior
+    assert prior.config.bank_pull == 0.0
+
+    def distances() -> np.ndarray:
+        parts = session.initial_parts(4, seed=3, resolution=64)
+        labels = [session.labels.index(p.label) for p in parts]
+        return bank.distance(np.stack([p.latent for p in parts]), np.array(labels))
+
+    old = prior.config
+    try:
+        drawn = distances()
+        prior.config = dataclasses.replace(old, bank_pull=1.0)
+        onto = distances()
+        prior.config = dataclasses.replace(old, bank_pull=0.5)
+        half = distances()
+    finally:
+        prior.config = old
+    assert (drawn > 0.02).all() and (onto < 1e-3).all()
+    assert (half <= 0.5 * drawn + 0.01).all()
+
+
 def test_a_shape_left_with_a_part_off_is_grown_again(session):
     """The 47th chair of a seed-0 batch (cIMLE, trained with h = 16; found by searching the
     batch's seeds, as the shipped model grows few such chairs): its first growth leaves the arms

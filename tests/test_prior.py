@@ -282,3 +282,32 @@ def test_a_refitted_prior_joins_a_shipped_bundle(tmp_path):
                 "placed_iou_gt_placement_voxel"}
     assert man["metrics_remeasured"]["keys"] == ["decoder_iou", "placement_scale_error"]
     assert not replaced & set(man["metrics_remeasured"]["keys"])
+
+
+def test_bank_pull_moves_drawn_codes_to_real_ones_and_draws_the_placement_given_them():
+    """``bank_pull`` a moves each drawn code the share a of the way to the nearest real code
+    (here one real part, z0 = 0.8, which the toy's height follows: t_z = 0.3 (z0 - 0.5)). The
+    placement is then drawn given the moved code, so at a = 1 every height centres on the real
+    part's 0.09 with the conditional spread 0.05; without a pull, or without a bank, the draws
+    are exactly the unpulled ones."""
+    z, lab, s, t = toy()
+    real = torch.full((6,), 0.5)
+    real[0] = 0.8
+    nearest = lambda codes, labels: real.expand(len(codes), 6)  # noqa: E731
+    gen = lambda: torch.Generator().manual_seed(2)  # noqa: E731
+    fitted = LatentPrior(PriorConfig(latent_dim=6, num_labels=1, placement=True)).fit(z, lab, s, t)
+    raw, _, (_, t_raw) = fitted.sample_placed(4000, gen())
+    for share in (0.5, 1.0):
+        prior = LatentPrior(PriorConfig(latent_dim=6, num_labels=1, placement=True,
+                                        bank_pull=share)).fit(z, lab, s, t)
+        pulled, _, (_, t_pulled) = prior.sample_placed(4000, gen(), nearest=nearest)
+        assert torch.allclose(pulled, raw + share * (real - raw), atol=1e-4)
+        expected = 0.3 * (raw[:, 0] + share * (0.8 - raw[:, 0]) - 0.5)
+        assert (t_pulled[:, 2] - expected).mean() == pytest.approx(0.0, abs=0.005)
+        assert (t_pulled[:, 2] - expected).std() == pytest.approx(0.05, rel=0.1)
+        assert torch.equal(prior.sample_placed(4000, gen())[0], raw)  # no bank: as drawn
+    assert t_pulled[:, 2].mean() == pytest.approx(0.09, abs=0.005)
+    assert t_raw[:, 2].std() > 1.1 * t_pulled[:, 2].std()
+    for bad in (-0.1, 1.5, True, "0.5"):
+        with pytest.raises(ValueError, match="bank_pull must be a share"):
+            PriorConfig(bank_pull=bad)

@@ -327,11 +327,16 @@ def test_sharpen_is_calibrated_to_the_real_codes_and_kept_without_retraining(tmp
     kept = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, configs=pulled,
                      classifier=False)
     assert kept["cimle"]["skipped"] and weights.load_module(wdir, "psn_cimle").config.bank_pull == 0.25
-    by_label = {"cimle": dict(cfgs["cimle"], bank_pull_by_label={"legs": 0.0})}
+    by_label = {"cimle": dict(cfgs["cimle"], bank_pull_by_label={"b": 0.0})}
     kept = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, configs=by_label,
                      classifier=False)
     cfg = weights.load_module(wdir, "psn_cimle").config
-    assert kept["cimle"]["skipped"] and cfg.bank_pull_by_label == {"legs": 0.0}
+    assert kept["cimle"]["skipped"] and cfg.bank_pull_by_label == {"b": 0.0}
+    # a label the data lacks would never be pulled: refused before anything is touched
+    with pytest.raises(ValueError, match=r"'legs', not a label of this dataset \(a, b, c, d\)"):
+        train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=encode, classifier=False,
+                  configs={"cimle": dict(cfgs["cimle"], bank_pull_by_label={"legs": 0.0})})
+    assert weights.load_module(wdir, "psn_cimle").config.bank_pull_by_label == {"b": 0.0}
     assert cfg.bank_pull == 0.25  # not given this time: kept as it was
     assert (wdir / "psn_cimle.safetensors").read_bytes() == before
     with pytest.raises(FileNotFoundError, match="psn_mdn"):
@@ -390,10 +395,14 @@ def test_export_set_changes_a_shipped_models_setting_and_nothing_else(tmp_path, 
                         'psn_cimle.bank_pull_by_label={"legs": 0, "back": 0.25}']) == 0
     assert weights.load_bundle(bundle)["modules"]["psn_cimle"].config.bank_pull_by_label == {
         "legs": 0, "back": 0.25}
+    # the prior's pull too (initial parts)
+    assert export.main(["--out", str(bundle), "--set", "prior.bank_pull=0.5"]) == 0
+    assert weights.load_bundle(bundle)["modules"]["prior"].config.bank_pull == 0.5
     after = {p.name: p.read_bytes() for p in bundle.iterdir()}
     for bad in ("psn_cimle.bank_pul=0.3", "psn_none.sharpen=2", "psn_cimle=0.3",
                 "psn_cimle.bank_pull=1.5", 'psn_cimle.bank_pull_by_label={"leg": 0}',
-                'psn_cimle.bank_pull_by_label={"legs": -1}', "psn_cimle.bank_pull_by_label=0.2"):
+                'psn_cimle.bank_pull_by_label={"legs": -1}', "psn_cimle.bank_pull_by_label=0.2",
+                "prior.bank_pull=1.5"):
         with pytest.raises(SystemExit):
             export.main(["--out", str(bundle), "--set", bad])
         assert {p.name: p.read_bytes() for p in bundle.iterdir()} == after

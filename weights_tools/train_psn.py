@@ -360,6 +360,13 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
     bad = [k for k in kinds if k not in KINDS]
     if bad:
         raise ValueError(f"unknown PSN kinds {bad}; known {KINDS}")
+    known = getattr(dataset, "meta", {}).get("labels")
+    for kind, fields in (configs or {}).items():
+        # a pull for a label the data lacks would never apply: refused before anything trains
+        odd = sorted(set(fields.get("bank_pull_by_label") or {}) - set(known or ()))
+        if known is not None and odd:
+            raise ValueError(f"{kind}.bank_pull_by_label names {', '.join(map(repr, odd))}, "
+                             f"not a label of this dataset ({', '.join(known)})")
     if encode is None:
         encode = load_encoder(run_dir, device)
     t0 = time.perf_counter()

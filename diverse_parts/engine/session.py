@@ -227,8 +227,11 @@ class Session:
                                 f"{', '.join(self.labels)}")
         frame = frame or Frame((0.0, 0.0, 0.0), 1.0)
         gen = torch.Generator().manual_seed(int(seed))
+        bank = self.models.part_bank
         z, labels, placed = self.prior.sample_placed(
-            n, gen, None if label is None else self.labels.index(label))
+            n, gen, None if label is None else self.labels.index(label),
+            nearest=None if bank is None else
+            (lambda codes, lbs: bank.nearest(codes, lbs.numpy())[1]))
         vol = torch.sigmoid(self.models.autoencoder.decode(z))
         # a placement prior draws where the part sits; older bundles regress it from the part
         s, t = placed if placed is not None else self.models.localizer_geometry(vol)

@@ -21,11 +21,14 @@ body widths spread 0.040 against the test bodies' 0.060). The mixture is drawn a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import nn
 
 from .config import ConfigBase
+
+Nearest = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 @dataclass
@@ -35,6 +38,16 @@ class PriorConfig(ConfigBase):
     temperature: float = 0.8  # < 1 keeps samples nearer the typical part (the code's noise only)
     placement: bool = False  # also model (log s, tx, ty, tz) jointly with the code
     components: int = 1  # mixture centres per label, sharing one covariance (1: one Gaussian)
+    # each drawn code moves this share of the way to the nearest real part code of its label
+    # (the bundle's part bank; 0: as drawn), and a placement prior then draws the placement
+    # given the moved code: drawn bodies lie off the real ones (session 39: guitars grown from
+    # real training bodies score 2.6 points of COV more than from drawn ones)
+    bank_pull: float = 0.0
+
+    def __post_init__(self) -> None:
+        v = self.bank_pull
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+            raise ValueError(f"bank_pull must be a share between 0 and 1, not {v!r}")
 
     @property
     def dim(self) -> int:
@@ -93,18 +106,22 @@ class LatentPrior(nn.Module):
         return self
 
     @torch.no_grad()
-    def sample(self, n: int, generator: torch.Generator, label: int | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(self, n: int, generator: torch.Generator, label: int | None = None,
+               nearest: Nearest | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``n`` latents [n, D] and their labels [n] (drawn by frequency unless given)."""
-        z, labels, _ = self.sample_placed(n, generator, label)
+        z, labels, _ = self.sample_placed(n, generator, label, nearest)
         return z, labels
 
     @torch.no_grad()
-    def sample_placed(self, n: int, generator: torch.Generator, label: int | None = None
+    def sample_placed(self, n: int, generator: torch.Generator, label: int | None = None,
+                      nearest: Nearest | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor, tuple | None]:
         """Latents, labels and, with ``placement``, their placements ``(s [n], t [n, 3])`` (else
         None). The temperature scales the code's noise only: the placement is drawn from its
-        full conditional spread given the code (the Cholesky factor's lower rows)."""
+        full conditional spread given the code (the Cholesky factor's lower rows).
+
+        ``nearest(z [n, latent_dim], labels [n]) -> [n, latent_dim]``: the nearest real code of
+        each label, which ``bank_pull`` moves the drawn codes towards (ignored at 0)."""
         c = self.config
         if label is None:
             labels = torch.multinomial(self.weight, n, replacement=True, generator=generator)
@@ -112,10 +129,15 @@ class LatentPrior(nn.Module):
             labels = torch.full((n,), int(label), dtype=torch.long)
         eps = torch.randn(n, c.dim, generator=generator)
         eps[:, :c.latent_dim] *= c.temperature
-        x = self.mean[labels] + torch.einsum("nij,nj->ni", self.chol[labels], eps)
+        offset = torch.zeros(n, c.dim)
         if c.components > 1:
             pick = torch.multinomial(self.centre_weight[labels], 1, generator=generator)[:, 0]
-            x = x + self.centres[labels, pick]
+            offset = self.centres[labels, pick]
+        chol = self.chol[labels]
+        if nearest is not None and c.bank_pull > 0:
+            eps = self._pulled(eps, self.mean[labels] + offset, chol, labels, nearest)
+        # summed in this order so that draws without a pull stay bit-identical to before it
+        x = self.mean[labels] + torch.einsum("nij,nj->ni", chol, eps) + offset
         z = x[:, :c.latent_dim].clamp(0.0, 1.0)
         if not c.placement:
             return z, labels, None
@@ -126,6 +148,21 @@ class LatentPrior(nn.Module):
         # average (their real heights sit outside that cube), and the wings and tails the PSNs
         # grow on a lifted body lean to one family.
         return z, labels, (s, x[:, c.latent_dim + 1:])
+
+    def _pulled(self, eps: torch.Tensor, centre: torch.Tensor, chol: torch.Tensor,
+                labels: torch.Tensor, nearest: Nearest) -> torch.Tensor:
+        """The code noise that puts each drawn code ``bank_pull`` of the way to its nearest
+        real code; the placement noise is kept, so the placement is drawn from its conditional
+        given the moved code (the factor is lower-triangular: the code rows see code noise
+        only)."""
+        d = self.config.latent_dim
+        code = centre[:, :d] + torch.einsum("nij,nj->ni", chol[:, :d, :d], eps[:, :d])
+        target = nearest(code.clamp(0.0, 1.0), labels).to(code.dtype)
+        moved = code + self.config.bank_pull * (target - code)
+        out = eps.clone()
+        out[:, :d] = torch.linalg.solve_triangular(
+            chol[:, :d, :d], (moved - centre[:, :d]).unsqueeze(-1), upper=False).squeeze(-1)
+        return out
 
 
 def _kmeans(x: torch.Tensor, k: int, seed: int, iters: int = 50
