@@ -1,6 +1,7 @@
 """The suggestion engine on the shipped chair weights: frames, determinism, replace, bad input."""
 import numpy as np
 import pytest
+import torch
 
 from diverse_parts.engine.assembly import Assembly, AssemblyError, PartMesh
 from diverse_parts.engine.meshing import is_watertight
@@ -140,6 +141,39 @@ def test_initial_parts_move_to_real_parts_by_the_priors_bank_pull(session):
         prior.config = old
     assert (drawn > 0.02).all() and (onto < 1e-3).all()
     assert (half <= 0.5 * drawn + 0.01).all()
+
+
+def test_initial_parts_like_no_real_part_are_drawn_again_with_the_priors_redraw(session):
+    """With the prior's ``redraw_unlike``, an initial part the part bank finds like no real
+    part of its label (judged on its reconstruction, as candidates are) is drawn again: every
+    part then passes, labels stay as asked, and the parts that passed at once are kept as they
+    were. Without it (the shipped chair), about a third of drawn seats are unlike any real one."""
+    import dataclasses
+
+    from diverse_parts.engine import pipeline
+
+    bank, prior, ae = session.models.part_bank, session.prior, session.models.autoencoder
+    assert prior.config.redraw_unlike == 0
+
+    def draw() -> tuple[list, np.ndarray]:
+        parts = session.initial_parts(8, seed=1, label="seat")
+        z = torch.as_tensor(np.stack([p.latent for p in parts]))
+        code = pipeline.reconstruction_code(ae, torch.sigmoid(ae.decode(z)))
+        return parts, bank.plausible(code, np.zeros(len(parts), dtype=int))
+
+    old = prior.config
+    try:
+        drawn, ok_drawn = draw()
+        prior.config = dataclasses.replace(old, redraw_unlike=8)
+        redrawn, ok_redrawn = draw()
+    finally:
+        prior.config = old
+    assert 0 < (~ok_drawn).sum() < 8 and ok_redrawn.all()
+    assert all(p.label == "seat" for p in redrawn)
+    for a, b, ok in zip(drawn, redrawn, ok_drawn):
+        assert np.array_equal(a.latent, b.latent) == bool(ok)
+    with pytest.raises(ValueError, match="redraw_unlike"):
+        dataclasses.replace(old, redraw_unlike=-1)
 
 
 def test_a_shape_left_with_a_part_off_is_grown_again(session):

@@ -227,12 +227,8 @@ class Session:
                                 f"{', '.join(self.labels)}")
         frame = frame or Frame((0.0, 0.0, 0.0), 1.0)
         gen = torch.Generator().manual_seed(int(seed))
-        bank = self.models.part_bank
-        z, labels, placed = self.prior.sample_placed(
-            n, gen, None if label is None else self.labels.index(label),
-            nearest=None if bank is None else
-            (lambda codes, lbs: bank.nearest(codes, lbs.numpy())[1]))
-        vol = torch.sigmoid(self.models.autoencoder.decode(z))
+        z, labels, placed, vol = self._draw_initial(
+            n, gen, None if label is None else self.labels.index(label))
         # a placement prior draws where the part sits; older bundles regress it from the part
         s, t = placed if placed is not None else self.models.localizer_geometry(vol)
         out = []
@@ -246,6 +242,39 @@ class Session:
             out.append(Suggestion(pipeline.to_world(verts, si, ti, frame), faces,
                                   self.labels[int(labels[i])], 1.0, z[i].numpy().copy(), si, ti))
         return out
+
+    def _draw_initial(self, n: int, gen: torch.Generator, label: int | None
+                      ) -> tuple[torch.Tensor, torch.Tensor, tuple | None, torch.Tensor]:
+        """The prior's codes, labels, placements and 32^3 reconstructions; with the prior's
+        ``redraw_unlike``, a code the part bank finds like no real part (judged on what it
+        decodes to, as candidates are) is drawn again with its label, so label frequencies
+        keep the prior's."""
+        bank, prior, ae = self.models.part_bank, self.prior, self.models.autoencoder
+        nearest = None if bank is None else (
+            lambda codes, lbs: bank.nearest(codes, lbs.numpy())[1])
+        z, labels, placed = prior.sample_placed(n, gen, label, nearest=nearest)
+        vol = torch.sigmoid(ae.decode(z))
+        tries = int(getattr(prior.config, "redraw_unlike", 0))
+        if bank is None or tries == 0:
+            return z, labels, placed, vol
+
+        def unlike(rows: torch.Tensor) -> torch.Tensor:
+            code = pipeline.reconstruction_code(ae, vol[rows])
+            return torch.as_tensor(~bank.plausible(code, labels[rows].numpy()))
+
+        bad = torch.nonzero(unlike(torch.arange(n)))[:, 0]
+        for _ in range(tries):
+            if len(bad) == 0:
+                break
+            for k in labels[bad].unique().tolist():  # in label order: deterministic per seed
+                rows = bad[labels[bad] == k]
+                z2, _, placed2 = prior.sample_placed(len(rows), gen, k, nearest=nearest)
+                z[rows] = z2
+                vol[rows] = torch.sigmoid(ae.decode(z2))
+                if placed is not None:
+                    placed[0][rows], placed[1][rows] = placed2[0], placed2[1]
+            bad = bad[unlike(bad)]
+        return z, labels, placed, vol
 
     def synthesize(self, iterations: int = 3, branching: int = 1, seed: int = 0,
                    model: str = "cimle", start_label: str | None = None,

@@ -43,11 +43,18 @@ class PriorConfig(ConfigBase):
     # given the moved code: drawn bodies lie off the real ones (session 39: guitars grown from
     # real training bodies score 2.6 points of COV more than from drawn ones)
     bank_pull: float = 0.0
+    # a drawn code whose decoded part the bundle's part bank finds like no real part of its
+    # label is drawn again (same label), up to this many times (0: kept as drawn): 44 % of the
+    # guitar's drawn bodies lie past the distance 95 % of held-out real bodies keep (session 40)
+    redraw_unlike: int = 0
 
     def __post_init__(self) -> None:
         v = self.bank_pull
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
             raise ValueError(f"bank_pull must be a share between 0 and 1, not {v!r}")
+        r = self.redraw_unlike
+        if isinstance(r, bool) or not isinstance(r, int) or not 0 <= r <= 100:
+            raise ValueError(f"redraw_unlike must be a count of draws from 0 to 100, not {r!r}")
 
     @property
     def dim(self) -> int:
