@@ -384,6 +384,8 @@ def test_cli_on_three_shapes(tmp_path):
     assert "--synthesis-start train" not in report  # the paper's loop: initial parts drawn
     r["details"]["rules"]["synthesis_start"] = "train"  # a block of real starts says so
     assert "`--synthesis-start train`" in R.render_section("chair", r["details"])
+    r["details"]["rules"]["synthesis_start"] = "decoded"
+    assert "`--synthesis-start decoded`" in R.render_section("chair", r["details"])
     assert r["details"]["rules"]["synthesis_retries"] == 1
     assert "`--synthesis-retries 1`" in report and "--synthesis-retries 1" in r["details"]["command"]
     mm = r["details"]["models"]
@@ -576,6 +578,12 @@ def test_synthesis_can_start_from_a_real_training_part(ds):
     assert any(np.allclose(a.verts, ds.part_mesh(p)[0]) and a.scale == float(ds.scale[p])
                for p in seats)
     assert a.latent.shape == (session.prior.config.latent_dim,)
+    # decoded: the same seat from its own code, at the same placement, in the same place
+    d = E.synthesis_start(session, ds, 5, "decoded")
+    assert np.array_equal(d.latent, a.latent) and (d.scale, d.label) == (a.scale, "seat")
+    assert not np.array_equal(d.verts, a.verts)
+    assert np.abs(d.verts.mean(0) - a.verts.mean(0)).max() < 0.03
+    assert np.abs(np.ptp(d.verts, 0) - np.ptp(a.verts, 0)).max() < 0.05
     its = len(ds.parts_of_shape(int(ds.test_shapes[0]))) - 1  # what synth_shapes grows
     leaf = session.synthesize(iterations=its, seed=5, model="cimle", retries=0, start=a)[0]
     assert leaf.parts[0] is a and len(leaf.parts) == its + 1

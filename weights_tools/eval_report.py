@@ -24,6 +24,16 @@ PAPER_SYNTH = {  # (COV %, MMD x 10^3, JSD x 10^2); chair: PML chairs (our data 
                "cimle": (53, 1.756, 2.583), "cddpm": (49, 1.829, 2.703)},
 }
 TARGET_COV = 55.0
+# what a block grown from other initial parts than the prior's says under its synthesis table
+START_NOTES = {
+    "train": (" The PSNs' shapes grow from real training parts (`--synthesis-start train`: a "
+              "training shape's first-label part at its true placement), not from the latent "
+              "prior: a diagnostic, not the paper's loop."),
+    "decoded": (" The PSNs' shapes grow from real training parts decoded from their own codes "
+                "(`--synthesis-start decoded`: a training shape's first-label part at its true "
+                "placement, as the bundle's decoder makes it), not from the latent prior: a "
+                "diagnostic, not the paper's loop."),
+}
 TARGET_PQ = 3.5
 TARGET_SD_CIMLE = 2.0
 TARGET_MINUTES = 20.0  # the paper's tables of one category, on this machine
@@ -214,10 +224,7 @@ def render_section(category: str, r: dict) -> str:
               "512 points) to the nearest training shape; copies: share closer than "
               f"{r.get('copy_threshold_cd', float('nan')):.4g} (the 5th percentile of the test "
               "shapes' own nearest-training CD, so about 5 % for held-out real shapes)."
-              + (" The PSNs' shapes grow from real training parts (`--synthesis-start train`: "
-                 "a training shape's first-label part at its true placement), not from the "
-                 "latent prior: a diagnostic, not the paper's loop."
-                 if rules.get("synthesis_start") == "train" else ""), "",
+              + START_NOTES.get(rules.get("synthesis_start"), ""), "",
               "| method | COV % | MMD x10^3 | JSD x10^2 | 1-NNA % | novelty NN x10^3 | copies % "
               "| paper COV / MMD / JSD |", "|---|---|---|---|---|---|---|---|"]
         paper = PAPER_SYNTH.get(category, {})

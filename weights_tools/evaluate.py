@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
+from diverse_parts.engine import pipeline
 from diverse_parts.engine import weights as engine_weights
 from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMesh
 from diverse_parts.engine.contact import box_grid
@@ -388,23 +389,32 @@ class Synthesized(NamedTuple):
     unlike: tuple[str, ...] = ()  # labels of the added parts like no real part (part bank)
 
 
-SYNTH_STARTS = ("prior", "train")
+SYNTH_STARTS = ("prior", "train", "decoded")
 
 
+@torch.no_grad()
 def synthesis_start(session, ds, k: int, start: str):
     """The k-th synthesis's initial part: None (``synthesize`` draws it from the latent prior,
     the paper's loop) or, with ``start`` "train", the first-label part (seat, body) of a
     training shape drawn with seed k, at its true placement. Growing from real parts takes the
-    prior out of the figures, so the gap between the two runs is the prior's share."""
+    prior out of the figures, so the gap between the two runs is the prior's share.
+    "decoded": that same part as the bundle decodes its own code, at the same true placement,
+    so the gap to "train" is what decoding the initial part costs and the rest of the prior's
+    share lies in the codes and placements it draws."""
     if start == "prior":
         return None
-    if start != "train":
+    if start not in SYNTH_STARTS:
         raise ValueError(f"unknown synthesis start {start!r}; expected one of {SYNTH_STARTS}")
     sh = int(np.random.default_rng([k, 11]).choice(ds.train_shapes))
     p = initial_part(ds, sh)
     v, f = ds.part_mesh(p)
-    return session.as_start(PartMesh(v, f, label=ds.label_name(p)), float(ds.scale[p]),
-                            np.asarray(ds.translation[p], np.float64))
+    s, t = float(ds.scale[p]), np.asarray(ds.translation[p], np.float64)
+    real = session.as_start(PartMesh(v, f, label=ds.label_name(p)), s, t)
+    if start == "train":
+        return real
+    verts, faces = pipeline.mesh_latent(session.models, torch.as_tensor(real.latent), 64)
+    return dataclasses.replace(real, verts=pipeline.to_world(verts, s, t, Frame((0, 0, 0), 1.0)),
+                               faces=faces)
 
 
 def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
@@ -1166,8 +1176,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    "first label's (default: seat, body) or any of its parts, drawn per round")
     p.add_argument("--synthesis-start", choices=SYNTH_STARTS, default="prior",
                    help="where synthesized shapes' initial parts come from: drawn from the "
-                   "latent prior (default, the paper's loop) or a training shape's first part "
-                   "at its true placement (takes the prior out of the figures)")
+                   "latent prior (default, the paper's loop), a training shape's first part "
+                   "at its true placement (train: takes the prior out of the figures), or "
+                   "that part decoded from its own code at that placement (decoded: the "
+                   "decoder's share of the prior's)")
     p.add_argument("--merge-into", metavar="FULL.json",
                    help="with --synthesis-seeds: merge this run's seed spreads (and the training "
                    "set's draws) into a full evaluation's JSON, rewrite it, and with --report "
