@@ -210,6 +210,17 @@ def test_prior_stage_fits_the_mixture_on_a_run(tmp_path):
     assert one["prior_temperature"] == 0.8
     cfg = weights.load_module(tmp_path / "run" / "weights", "prior").config
     assert cfg.components == 1 and cfg.temperature == 0.8
+    # a kernel prior (train --prior-rows 400 --prior-bandwidth 0): draws are the training
+    # split's own codes, with their placements
+    kernel = train_prior(tmp_path / "run", ds, rows=400, bandwidth=0.0)
+    assert (kernel["prior_rows"], kernel["prior_bandwidth"]) == (400, 0.0)
+    prior = weights.load_module(tmp_path / "run" / "weights", "prior")
+    z, labels, (s, t) = prior.sample_placed(16, torch.Generator().manual_seed(0), present[0])
+    parts = np.asarray(ds.split_parts("train"))
+    own = parts[np.asarray(ds.label)[parts] == present[0]]
+    real = np.c_[np.log(np.asarray(ds.scale)[own]), np.asarray(ds.translation)[own]]
+    drawn = np.c_[np.log(s.numpy()), t.numpy()]
+    assert np.abs(drawn[:, None] - real[None]).max(2).min(1).max() < 2e-3
 
 
 def test_a_refitted_prior_joins_a_shipped_bundle(tmp_path):
@@ -311,3 +322,43 @@ def test_bank_pull_moves_drawn_codes_to_real_ones_and_draws_the_placement_given_
     for bad in (-0.1, 1.5, True, "0.5"):
         with pytest.raises(ValueError, match="bank_pull must be a share"):
             PriorConfig(bank_pull=bad)
+
+
+def test_kernel_prior_draws_real_rows_and_their_placements_with_the_bandwidths_noise(tmp_path):
+    """``rows``: each label's draws start from one of its training rows, every row alike. At
+    bandwidth 0 a draw is a training part's own code and placement; at h, the noise around it
+    is h times the within-cluster spread (of ``components`` clusters). A label with more rows
+    keeps a seeded subset of ``rows``; the rows are saved and loaded with the prior."""
+    from diverse_parts.engine import weights
+
+    z, lab, s, t = toy(600)
+    rows = torch.cat([z, s[:, None].log(), t], 1)
+    exact = LatentPrior(PriorConfig(latent_dim=6, num_labels=1, placement=True, rows=600,
+                                    temperature=0.3)).fit(z, lab, s, t)
+    code, _, (ss, ts) = exact.sample_placed(3000, torch.Generator().manual_seed(4))
+    drawn = torch.cat([code, ss[:, None].log(), ts], 1)
+    d = torch.cdist(drawn.double(), rows.double())
+    assert d.min(1).values.max() < 1e-5  # each draw is a row, code and placement together
+    hits = torch.bincount(d.argmin(1), minlength=600)
+    assert (hits > 0).float().mean() > 0.98 and hits.max() < 20  # every row alike
+    # a bandwidth: noise around the row at h times the label's spread, on every dimension
+    wide = LatentPrior(PriorConfig(latent_dim=6, num_labels=1, placement=True, rows=600,
+                                   bandwidth=0.5)).fit(z, lab, s, t)
+    code, _, (ss, ts) = wide.sample_placed(3000, torch.Generator().manual_seed(4))
+    dev = torch.cat([code, ss[:, None].log(), ts], 1) - rows[d.argmin(1)]
+    assert dev[:, 1].std() == pytest.approx(0.5 * 0.1, rel=0.1)        # a code coordinate
+    assert dev[:, 6].std() == pytest.approx(0.5 * 0.1, rel=0.15)       # log s
+    # fewer rows kept than the label has: a seeded subset, the same on every fit
+    few = [LatentPrior(PriorConfig(latent_dim=6, num_labels=1, placement=True, rows=50)).fit(
+        z, lab, s, t) for _ in range(2)]
+    assert torch.equal(few[0].centres, few[1].centres) and few[0].centres.shape[1] == 50
+    code = few[0].sample(500, torch.Generator().manual_seed(1))[0]
+    assert len(torch.unique(code, dim=0)) <= 50
+    weights.save_module(tmp_path, "prior", wide, wide.config)
+    back = weights.load_module(tmp_path, "prior")
+    assert back.config.rows == 600 and back.config.bandwidth == 0.5
+    assert torch.allclose(back.sample(64, torch.Generator().manual_seed(2))[0],
+                          wide.sample(64, torch.Generator().manual_seed(2))[0], atol=2e-3)
+    for bad in ({"rows": -1}, {"rows": 2.5}, {"bandwidth": -0.1}, {"rows": True}):
+        with pytest.raises(ValueError, match="non-negative"):
+            PriorConfig(**bad)

@@ -183,7 +183,8 @@ def _other_dataset(path: str, ds):
 def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: str, seed: int,
                epochs_scale: float, data_path: str = "", warm_start: float | None = None,
                sampler_data: str | None = None, prior_components: int | None = None,
-               prior_temperature: float | None = None,
+               prior_temperature: float | None = None, prior_rows: int = 0,
+               prior_bandwidth: float = 0.0,
                psn_configs: dict[str, dict] | None = None) -> dict:
     """Run ``stages`` in order on a loaded dataset; returns {stage: metrics}.
     ``psn_configs`` overrides PSN config fields per kind (``parse_psn_configs``)."""
@@ -257,7 +258,7 @@ def run_stages(out: Path, ds, stages: list[str], psn_kinds: list[str], device: s
             results[stage] = train_prior(
                 out, ds, device,
                 components=COMPONENTS if prior_components is None else prior_components,
-                temperature=prior_temperature)
+                temperature=prior_temperature, rows=prior_rows, bandwidth=prior_bandwidth)
         else:
             raise ValueError(f"unknown stage {stage}")
         _record_timing(out, stage, time.time() - t0, add=add_time)
@@ -327,6 +328,14 @@ def main(argv: list[str]) -> int:
                     help="prior stage: scale of the code's noise when drawing (default 1.0 for "
                          "a mixture, 0.8 for one Gaussian; the shipped airplane's one Gaussian "
                          "is drawn at 1.0)")
+    ap.add_argument("--prior-rows", type=int, default=0, metavar="N",
+                    help="prior stage: a kernel prior, each label's draws around up to N of its "
+                         "training rows (code and placement) instead of fitted centres (default "
+                         "0: fitted centres)")
+    ap.add_argument("--prior-bandwidth", type=float, default=0.0, metavar="H",
+                    help="prior stage, with --prior-rows: the noise around a row, the "
+                         "within-cluster spread (of --prior-components clusters) times H "
+                         "(default 0: the rows' own codes and placements)")
     ap.add_argument("--psn-config", action="append", default=[], metavar="KIND.FIELD=VALUE",
                     help="psn stage: override a PSN config field (repeatable), e.g. "
                          "cimle.samples=32; a saved PSN with another config is trained again")
@@ -347,5 +356,6 @@ def main(argv: list[str]) -> int:
     run_stages(Path(a.out), ds, stages, [k for k in a.psn.split(",") if k], a.device, a.seed,
                a.epochs_scale, a.data, warm_start=a.warm_start, sampler_data=a.sampler_data,
                prior_components=a.prior_components, prior_temperature=a.prior_temperature,
+               prior_rows=a.prior_rows, prior_bandwidth=a.prior_bandwidth,
                psn_configs=psn_configs)
     return 0

@@ -20,11 +20,13 @@ MIXTURE_COMPONENTS = 16  # the guitar's: ~25 training rows per centre for a 400-
 
 
 def train_prior(run_dir: str | Path, ds, device: str = "cpu", placement: bool = True,
-                components: int = COMPONENTS, temperature: float | None = None) -> dict:
+                components: int = COMPONENTS, temperature: float | None = None,
+                rows: int = 0, bandwidth: float = 0.0) -> dict:
     """Fit the prior on the train split's codes (and, with ``placement``, their placements in
     their shapes: initial parts then sit where real ones do, at their real spread).
     ``temperature`` defaults to 1 for a mixture and to 0.8 for one Gaussian (the tempered draw
-    the single Gaussian shipped with)."""
+    the single Gaussian shipped with). ``rows`` > 0 fits a kernel prior around up to that many
+    training rows per label, with noise ``bandwidth`` times the within-cluster spread."""
     if temperature is None:
         temperature = 1.0 if components > 1 else 0.8
     run_dir = Path(run_dir)
@@ -34,7 +36,7 @@ def train_prior(run_dir: str | Path, ds, device: str = "cpu", placement: bool = 
     labels = torch.as_tensor(np.asarray(ds.label)[parts].astype(np.int64))
     prior = LatentPrior(PriorConfig(latent_dim=z.shape[1], num_labels=len(ds.labels),
                                     placement=placement, components=components,
-                                    temperature=temperature))
+                                    temperature=temperature, rows=rows, bandwidth=bandwidth))
     scale = translation = None
     if placement:
         scale = torch.as_tensor(np.asarray(ds.scale)[parts], dtype=torch.float32)
@@ -42,4 +44,5 @@ def train_prior(run_dir: str | Path, ds, device: str = "cpu", placement: bool = 
     prior.fit(z.cpu().float(), labels, scale, translation)
     weights.save_module(run_dir / "weights", "prior", prior, prior.config)
     return {"prior_parts": int(len(parts)), "prior_placement": bool(placement),
-            "prior_components": int(components), "prior_temperature": float(temperature)}
+            "prior_components": int(components), "prior_temperature": float(temperature),
+            "prior_rows": int(rows), "prior_bandwidth": float(bandwidth)}

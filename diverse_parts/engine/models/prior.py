@@ -47,11 +47,25 @@ class PriorConfig(ConfigBase):
     # label is drawn again (same label), up to this many times (0: kept as drawn): 44 % of the
     # guitar's drawn bodies lie past the distance 95 % of held-out real bodies keep (session 40)
     redraw_unlike: int = 0
+    # > 0: a kernel prior. Each label keeps up to this many of its training rows (code and
+    # placement) as its centres, drawn alike, and adds noise of the within-cluster covariance
+    # (of ``components`` k-means clusters) times ``bandwidth`` on every dimension; ``temperature``
+    # is not used. Fitted centres drew the guitar's bodies unlike real ones: grown from real
+    # bodies decoded from their own codes, at their true placements, the guitar's cDDPM scores
+    # COV 53.4 against 49.2 from the mixture (session 40).
+    rows: int = 0
+    bandwidth: float = 0.0
 
     def __post_init__(self) -> None:
         v = self.bank_pull
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
             raise ValueError(f"bank_pull must be a share between 0 and 1, not {v!r}")
+        for name in ("rows", "bandwidth"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0 or (
+                    name == "rows" and not isinstance(v, int)):
+                raise ValueError(f"{name} must be a non-negative "
+                                 f"{'count' if name == 'rows' else 'number'}, not {v!r}")
         r = self.redraw_unlike
         if isinstance(r, bool) or not isinstance(r, int) or not 0 <= r <= 100:
             raise ValueError(f"redraw_unlike must be a count of draws from 0 to 100, not {r!r}")
@@ -68,10 +82,15 @@ class LatentPrior(nn.Module):
         self.register_buffer("mean", torch.full((c.num_labels, c.dim), 0.5))
         self.register_buffer("chol", torch.eye(c.dim).repeat(c.num_labels, 1, 1) * 0.01)
         self.register_buffer("weight", torch.full((c.num_labels,), 1.0 / c.num_labels))
-        if c.components > 1:  # offsets of the centres from each label's mean, and their weights
-            self.register_buffer("centres", torch.zeros(c.num_labels, c.components, c.dim))
-            self.register_buffer("centre_weight",
-                                 torch.full((c.num_labels, c.components), 1.0 / c.components))
+        if self.centred:  # offsets of the centres from each label's mean, and their weights
+            k = c.rows or c.components
+            self.register_buffer("centres", torch.zeros(c.num_labels, k, c.dim))
+            self.register_buffer("centre_weight", torch.full((c.num_labels, k), 1.0 / k))
+
+    @property
+    def centred(self) -> bool:
+        """Draws around centres (a mixture's or a kernel prior's rows), not one mean."""
+        return self.config.rows > 0 or self.config.components > 1
 
     @torch.no_grad()
     def fit(self, z: torch.Tensor, labels: torch.Tensor, scale: torch.Tensor | None = None,
@@ -94,15 +113,23 @@ class LatentPrior(nn.Module):
             if c.components > 1:
                 centres, assign = _kmeans(zk, c.components, seed=k)
                 kk = len(centres)  # fewer than asked when the label has fewer rows
-                self.centres[k] = 0.0
-                self.centres[k, :kk] = (centres - zk.mean(0)).float()
-                self.centre_weight[k] = torch.bincount(
-                    assign, minlength=c.components).double().div(len(zk)).float()
+                if c.rows == 0:  # a kernel prior keeps only their spread (below)
+                    self.centres[k] = 0.0
+                    self.centres[k, :kk] = (centres - zk.mean(0)).float()
+                    self.centre_weight[k] = torch.bincount(
+                        assign, minlength=c.components).double().div(len(zk)).float()
                 # the covariance within the clusters, pooled (centred per cluster): n - k
                 # degrees of freedom
                 resid, centred = zk - centres[assign] + zk.mean(0), kk
             cov = (torch.cov(resid.T, correction=min(centred, len(zk) - 1)) if len(zk) > 1
                    else torch.zeros(dim, dim, dtype=zk.dtype))
+            if c.rows > 0:  # the rows themselves are the centres (a seeded subset if too many)
+                keep = (torch.randperm(len(zk), generator=torch.Generator().manual_seed(k))
+                        [:c.rows].sort().values if len(zk) > c.rows else torch.arange(len(zk)))
+                self.centres[k] = 0.0
+                self.centres[k, :len(keep)] = (zk[keep] - zk.mean(0)).float()
+                self.centre_weight[k] = 0.0
+                self.centre_weight[k, :len(keep)] = 1.0 / len(keep)
             # jitter keeps the factor defined; far smaller on the placement dims, where real
             # spreads are small (a chair's seat is centred in x to 0.004)
             jitter = torch.full((dim,), 1e-4, dtype=cov.dtype)
@@ -135,9 +162,12 @@ class LatentPrior(nn.Module):
         else:
             labels = torch.full((n,), int(label), dtype=torch.long)
         eps = torch.randn(n, c.dim, generator=generator)
-        eps[:, :c.latent_dim] *= c.temperature
+        if c.rows > 0:
+            eps *= c.bandwidth
+        else:
+            eps[:, :c.latent_dim] *= c.temperature
         offset = torch.zeros(n, c.dim)
-        if c.components > 1:
+        if self.centred:
             pick = torch.multinomial(self.centre_weight[labels], 1, generator=generator)[:, 0]
             offset = self.centres[labels, pick]
         chol = self.chol[labels]
