@@ -338,7 +338,8 @@ def test_kernel_prior_draws_real_rows_and_their_placements_with_the_bandwidths_n
     code, _, (ss, ts) = exact.sample_placed(3000, torch.Generator().manual_seed(4))
     drawn = torch.cat([code, ss[:, None].log(), ts], 1)
     d = torch.cdist(drawn.double(), rows.double())
-    assert d.min(1).values.max() < 1e-5  # each draw is a row, code and placement together
+    # each draw is a row, code and placement together (codes kept to 1/255)
+    assert d.min(1).values.max() < 0.5 / 255 * 6 ** 0.5
     hits = torch.bincount(d.argmin(1), minlength=600)
     assert (hits > 0).float().mean() > 0.98 and hits.max() < 20  # every row alike
     # a bandwidth: noise around the row at h times the label's spread, on every dimension
@@ -351,7 +352,7 @@ def test_kernel_prior_draws_real_rows_and_their_placements_with_the_bandwidths_n
     # fewer rows kept than the label has: a seeded subset, the same on every fit
     few = [LatentPrior(PriorConfig(latent_dim=6, num_labels=1, placement=True, rows=50)).fit(
         z, lab, s, t) for _ in range(2)]
-    assert torch.equal(few[0].centres, few[1].centres) and few[0].centres.shape[1] == 50
+    assert torch.equal(few[0].row_codes, few[1].row_codes) and few[0].row_codes.shape[1] == 50
     code = few[0].sample(500, torch.Generator().manual_seed(1))[0]
     assert len(torch.unique(code, dim=0)) <= 50
     weights.save_module(tmp_path, "prior", wide, wide.config)

@@ -82,10 +82,23 @@ class LatentPrior(nn.Module):
         self.register_buffer("mean", torch.full((c.num_labels, c.dim), 0.5))
         self.register_buffer("chol", torch.eye(c.dim).repeat(c.num_labels, 1, 1) * 0.01)
         self.register_buffer("weight", torch.full((c.num_labels,), 1.0 / c.num_labels))
-        if self.centred:  # offsets of the centres from each label's mean, and their weights
-            k = c.rows or c.components
-            self.register_buffer("centres", torch.zeros(c.num_labels, k, c.dim))
-            self.register_buffer("centre_weight", torch.full((c.num_labels, k), 1.0 / k))
+        if c.rows > 0:  # the kept rows: codes as bytes (a latent lies in (0, 1); 1/255 steps
+            # change a decoded part far less than the codes' spread), so that a kernel over
+            # 400 rows per label keeps a bundle under its size limit; placements as floats
+            self.register_buffer("row_codes", torch.zeros(c.num_labels, c.rows, c.latent_dim,
+                                                          dtype=torch.uint8))
+            self.register_buffer("row_places", torch.zeros(c.num_labels, c.rows,
+                                                           c.dim - c.latent_dim))
+            self.register_buffer("centre_weight", torch.full((c.num_labels, c.rows), 1.0 / c.rows))
+        elif c.components > 1:  # offsets of the centres from each label's mean, and weights
+            self.register_buffer("centres", torch.zeros(c.num_labels, c.components, c.dim))
+            self.register_buffer("centre_weight",
+                                 torch.full((c.num_labels, c.components), 1.0 / c.components))
+
+    def kernel_row(self, labels: torch.Tensor, pick: torch.Tensor) -> torch.Tensor:
+        """[n, dim] the kept training rows ``pick`` of ``labels`` (a kernel prior's centres)."""
+        return torch.cat([self.row_codes[labels, pick].float() / 255.0,
+                          self.row_places[labels, pick]], 1)
 
     @property
     def centred(self) -> bool:
@@ -126,8 +139,12 @@ class LatentPrior(nn.Module):
             if c.rows > 0:  # the rows themselves are the centres (a seeded subset if too many)
                 keep = (torch.randperm(len(zk), generator=torch.Generator().manual_seed(k))
                         [:c.rows].sort().values if len(zk) > c.rows else torch.arange(len(zk)))
-                self.centres[k] = 0.0
-                self.centres[k, :len(keep)] = (zk[keep] - zk.mean(0)).float()
+                d = c.latent_dim
+                self.row_codes[k] = 0
+                self.row_codes[k, :len(keep)] = (zk[keep, :d].clamp(0, 1) * 255).round().to(
+                    torch.uint8)
+                self.row_places[k] = 0.0
+                self.row_places[k, :len(keep)] = zk[keep, d:].float()
                 self.centre_weight[k] = 0.0
                 self.centre_weight[k, :len(keep)] = 1.0 / len(keep)
             # jitter keeps the factor defined; far smaller on the placement dims, where real
@@ -169,7 +186,8 @@ class LatentPrior(nn.Module):
         offset = torch.zeros(n, c.dim)
         if self.centred:
             pick = torch.multinomial(self.centre_weight[labels], 1, generator=generator)[:, 0]
-            offset = self.centres[labels, pick]
+            offset = (self.kernel_row(labels, pick) - self.mean[labels] if c.rows > 0
+                      else self.centres[labels, pick])
         chol = self.chol[labels]
         if nearest is not None and c.bank_pull > 0:
             eps = self._pulled(eps, self.mean[labels] + offset, chol, labels, nearest)
