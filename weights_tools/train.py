@@ -322,8 +322,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--prior-components", type=int, default=None, metavar="K",
                     help="prior stage: Gaussians per label (default 1: one Gaussian, drawn at "
                          "temperature 0.8 unless --prior-temperature says otherwise, the shipped "
-                         "chair's and airplane's; 16: a mixture sharing one covariance, the "
-                         "shipped guitar's)")
+                         "chair's and airplane's; 16: a mixture sharing one covariance, whose "
+                         "within-cluster spread the shipped guitar's kernel prior uses)")
     ap.add_argument("--prior-temperature", type=float, default=None, metavar="T",
                     help="prior stage: scale of the code's noise when drawing (default 1.0 for "
                          "a mixture, 0.8 for one Gaussian; the shipped airplane's one Gaussian "
@@ -331,11 +331,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--prior-rows", type=int, default=0, metavar="N",
                     help="prior stage: a kernel prior, each label's draws around up to N of its "
                          "training rows (code and placement) instead of fitted centres (default "
-                         "0: fitted centres)")
+                         "0: fitted centres; the shipped guitar's: 400)")
     ap.add_argument("--prior-bandwidth", type=float, default=0.0, metavar="H",
                     help="prior stage, with --prior-rows: the noise around a row, the "
                          "within-cluster spread (of --prior-components clusters) times H "
-                         "(default 0: the rows' own codes and placements)")
+                         "(default 0: the rows' own codes and placements; the shipped guitar's: "
+                         "0.25)")
     ap.add_argument("--psn-config", action="append", default=[], metavar="KIND.FIELD=VALUE",
                     help="psn stage: override a PSN config field (repeatable), e.g. "
                          "cimle.samples=32; a saved PSN with another config is trained again")
