@@ -24,6 +24,9 @@ PAPER_SYNTH = {  # (COV %, MMD x 10^3, JSD x 10^2); chair: PML chairs (our data 
                "cimle": (53, 1.756, 2.583), "cddpm": (49, 1.829, 2.703)},
 }
 TARGET_COV = 55.0
+TARGET_PQ = 3.5
+TARGET_SD_CIMLE = 2.0
+TARGET_MINUTES = 20.0  # the paper's tables of one category, on this machine
 # what a block grown from other initial parts than the prior's says under its synthesis table
 START_NOTES = {
     "train": (" The PSNs' shapes grow from real training parts (`--synthesis-start train`: a "
@@ -34,9 +37,6 @@ START_NOTES = {
                 "placement, as the bundle's decoder makes it), not from the latent prior: a "
                 "diagnostic, not the paper's loop."),
 }
-TARGET_PQ = 3.5
-TARGET_SD_CIMLE = 2.0
-TARGET_MINUTES = 20.0  # the paper's tables of one category, on this machine
 
 
 def _f(v, fmt: str = ".2f") -> str:

@@ -12,6 +12,13 @@ from typing import Any, TypeVar
 T = TypeVar("T", bound="ConfigBase")
 
 
+def check_share(name: str, v: object) -> None:
+    """Refuse a share (a pull, a fraction) outside [0, 1] when a config is made, not when it is
+    first used."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+        raise ValueError(f"{name} must be a share between 0 and 1, not {v!r}")
+
+
 @dataclass
 class ConfigBase:
     def to_dict(self) -> dict[str, Any]:

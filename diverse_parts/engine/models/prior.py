@@ -26,7 +26,7 @@ from typing import Callable
 import torch
 from torch import nn
 
-from .config import ConfigBase
+from .config import ConfigBase, check_share
 
 Nearest = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -57,9 +57,7 @@ class PriorConfig(ConfigBase):
     bandwidth: float = 0.0
 
     def __post_init__(self) -> None:
-        v = self.bank_pull
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
-            raise ValueError(f"bank_pull must be a share between 0 and 1, not {v!r}")
+        check_share("bank_pull", self.bank_pull)
         for name in ("rows", "bandwidth"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0 or (

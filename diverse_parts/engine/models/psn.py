@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .config import ConfigBase
+from .config import ConfigBase, check_share
 
 KINDS: tuple[str, ...] = ("mdn", "cgan", "cimle", "cddpm")
 
@@ -69,8 +69,7 @@ class PSNConfig(ConfigBase):
                              '{"legs": 0}')
         pulls.update({f"bank_pull_by_label[{k!r}]": v for k, v in self.bank_pull_by_label.items()})
         for name, v in pulls.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
-                raise ValueError(f"{name} must be a share between 0 and 1, not {v!r}")
+            check_share(name, v)
 
 
 class PSNBase(nn.Module):
