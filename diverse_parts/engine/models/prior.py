@@ -58,12 +58,12 @@ class PriorConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         check_share("bank_pull", self.bank_pull)
-        for name in ("rows", "bandwidth"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0 or (
-                    name == "rows" and not isinstance(v, int)):
-                raise ValueError(f"{name} must be a non-negative "
-                                 f"{'count' if name == 'rows' else 'number'}, not {v!r}")
+        r = self.rows
+        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+            raise ValueError(f"rows must be a non-negative count, not {r!r}")
+        h = self.bandwidth
+        if isinstance(h, bool) or not isinstance(h, (int, float)) or h < 0:
+            raise ValueError(f"bandwidth must be a non-negative number, not {h!r}")
         r = self.redraw_unlike
         if isinstance(r, bool) or not isinstance(r, int) or not 0 <= r <= 100:
             raise ValueError(f"redraw_unlike must be a count of draws from 0 to 100, not {r!r}")
