@@ -3,6 +3,11 @@ with shipped chair weights and data, a 3-shape run of the CLI."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -611,3 +616,68 @@ def test_filter_settings_reach_this_process_and_the_workers(ds, capsys):
     assert E.main(["--category", "chair", "--weights", str(WEIGHTS), "--data", str(ds.path),
                    "--filter", "contact_shell=maybe"]) == 2
     assert "contact_shell wants true or false" in capsys.readouterr().err
+
+
+_ORPHAN = '''
+import multiprocessing, sys, time
+from pathlib import Path
+from weights_tools.evaluate import exit_with_parent
+
+
+def child(ready: str, watch: bool) -> None:
+    if watch:
+        exit_with_parent()
+    Path(ready).write_text("ready")
+    time.sleep(300)  # a worker's long job
+
+
+if __name__ == "__main__":
+    ctx = multiprocessing.get_context("spawn")
+    kids = [ctx.Process(target=child, args=(f"{sys.argv[1]}/{w}", w == "watch"))
+            for w in ("watch", "plain")]
+    for k in kids:
+        k.start()
+    print(" ".join(str(k.pid) for k in kids), flush=True)
+    time.sleep(300)
+'''
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (a container's init may never reap an orphan)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_a_worker_ends_when_the_evaluation_that_spawned_it_is_killed(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    parent = subprocess.Popen([sys.executable, str(script), str(tmp_path)], env=env,
+                              stdout=subprocess.PIPE, text=True)
+    watching, plain = map(int, parent.stdout.readline().split())
+    try:
+        for _ in range(600):  # both children imported the module and are in their jobs
+            if (tmp_path / "watch").exists() and (tmp_path / "plain").exists():
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail("the children never started")
+        parent.send_signal(signal.SIGKILL)  # as `kill -9` of an evaluation: no cleanup runs
+        parent.wait()
+        for _ in range(300):
+            if not _running(watching):
+                break
+            time.sleep(0.1)
+        assert not _running(watching), "the watching worker outlived its parent"
+        # without the watch a worker plays its job on with no one to give it to
+        assert _running(plain)
+    finally:
+        for pid in (watching, plain):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

@@ -35,8 +35,10 @@ import argparse
 import dataclasses
 import json
 import multiprocessing
+import multiprocessing.connection
 import os
 import sys
+import threading
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
@@ -762,8 +764,24 @@ def default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
+def exit_with_parent() -> None:
+    """In a spawned worker: end this process as soon as the one that started it ends. A job is
+    half the test shapes' rounds (minutes); a worker whose parent was killed otherwise plays it
+    to the end before it finds no one to give it to (session 40: four ran on for up to 50 min)."""
+    parent = multiprocessing.parent_process()
+    if parent is None:  # not a child of multiprocessing: nothing to watch
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(1)  # no cleanup to run: the worker's results have no one to go to
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _worker_init(category: str, weights: str, data: str, threads: int,
                  filters: Sequence[str] = ()) -> None:
+    exit_with_parent()
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     _WORKER.update(ds=load_dataset(data), session=open_session(category, weights, filters))
