@@ -406,3 +406,73 @@ def test_export_set_changes_a_shipped_models_setting_and_nothing_else(tmp_path, 
         with pytest.raises(SystemExit):
             export.main(["--out", str(bundle), "--set", bad])
         assert {p.name: p.read_bytes() for p in bundle.iterdir()} == after
+
+
+def test_a_bundle_ships_psns_without_what_only_training_reads(tmp_path):
+    import json
+
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from diverse_parts.engine import weights
+    from weights_tools import export as X
+
+    run, bundle, old = tmp_path / "run", tmp_path / "bundle", tmp_path / "old"
+    torch.manual_seed(0)
+    saved = {}
+    for kind in KINDS:
+        m = make_psn(kind, make_config(kind, **SMALL[kind]))
+        if kind == "cddpm":  # an EMA apart from the online weights, as after training
+            torch.nn.init.normal_(m.ema.out[-1].weight, std=0.05)
+            torch.nn.init.normal_(m.denoiser.out[-1].weight, std=0.05)
+        weights.save_module(run, f"psn_{kind}", m.eval(), m.config)
+        saved[kind] = weights.load_module(run, f"psn_{kind}")  # as training left it
+    bundle.mkdir()
+    old.mkdir()
+    for kind in KINDS:
+        X._copy_verified(run, bundle, f"psn_{kind}")
+        X._copy_verified(run, old, f"psn_{kind}", inference_only=False)
+
+    def keys(d, kind):
+        with safe_open(str(d / f"psn_{kind}.safetensors"), "pt") as f:
+            return set(f.keys())
+
+    assert not any(k.startswith("discriminator.") for k in keys(bundle, "cgan"))
+    assert not any(k.startswith("denoiser.") for k in keys(bundle, "cddpm"))
+    assert any(k.startswith("ema.") for k in keys(bundle, "cddpm"))
+    for kind in ("mdn", "cimle"):  # nothing to leave out: the very file
+        assert ((bundle / f"psn_{kind}.safetensors").read_bytes()
+                == (run / f"psn_{kind}.safetensors").read_bytes())
+    assert sum(p.stat().st_size for p in bundle.iterdir()) < 0.75 * sum(
+        p.stat().st_size for p in old.iterdir())
+    y = torch.rand(3, D)
+    for kind in KINDS:
+        shipped = weights.load_module(bundle, f"psn_{kind}")
+        assert torch.equal(shipped.sample(y, 4, torch.Generator().manual_seed(1)),
+                           saved[kind].sample(y, 4, torch.Generator().manual_seed(1))), kind
+    # a shipped cDDPM trains on from its EMA, not from a fresh denoiser
+    cd = weights.load_module(bundle, "psn_cddpm")
+    assert all(torch.equal(a, b) for a, b in zip(cd.denoiser.state_dict().values(),
+                                                 cd.ema.state_dict().values()))
+    assert not torch.equal(cd.denoiser.out[-1].weight, saved["cddpm"].denoiser.out[-1].weight)
+
+    # a bundle exported before: stripped in place, once, and it samples as before
+    weights.write_manifest(old, {"category": "toy"})
+    man = X.strip_bundle(old)
+    assert man["stripped"] == ["psn_cddpm", "psn_cgan"]
+    assert X.strip_bundle(old)["stripped"] == []
+    mods = weights.load_bundle(old)["modules"]
+    assert torch.equal(mods["psn_cgan"].sample(y, 4, torch.Generator().manual_seed(1)),
+                       saved["cgan"].sample(y, 4, torch.Generator().manual_seed(1)))
+
+    # what only training reads is left out whole or not at all: part of it missing is corrupt
+    t = load_file(str(run / "psn_cgan.safetensors"))
+    del t[sorted(k for k in t if k.startswith("discriminator."))[0]]
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    save_file(t, str(bad / "psn_cgan.safetensors"))
+    rec = json.loads((run / "psn_cgan.json").read_text())
+    rec["sha256"] = weights.sha256_file(bad / "psn_cgan.safetensors")
+    (bad / "psn_cgan.json").write_text(json.dumps(rec))
+    with pytest.raises(weights.WeightsError, match="missing.*discriminator"):
+        weights.load_module(bad, "psn_cgan")

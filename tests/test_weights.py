@@ -107,3 +107,19 @@ def test_loading_uses_no_pickle(tmp_path, monkeypatch):
     b = weights.load_bundle(tmp_path)
     assert len(b["modules"]) == 3
     assert not list(tmp_path.glob("*.pt")) and not list(tmp_path.glob("*.pkl"))
+
+
+def test_shipped_bundles_fit_45_mb_together_and_hold_nothing_only_training_reads():
+    from pathlib import Path
+
+    from safetensors import safe_open
+
+    root = Path(weights.__file__).resolve().parents[1] / "weights"
+    bundles = sorted(p.parent for p in root.glob("*/manifest.json"))
+    assert {b.name for b in bundles} >= {"chair", "airplane", "guitar"}
+    total = sum(f.stat().st_size for b in bundles for f in b.iterdir() if f.is_file())
+    assert total <= 45_000_000, f"{total / 1e6:.2f} MB"  # issue 4: at most 45 MB together
+    for b in bundles:
+        for name, m in weights.load_bundle(b)["modules"].items():
+            with safe_open(str(b / f"{name}.safetensors"), "pt") as f:
+                assert not set(weights.training_only_keys(m)) & set(f.keys()), (b.name, name)

@@ -2,7 +2,8 @@
 
 (``--dataset-figures data/chair --out diverse_parts/weights/chair`` adds the dataset figures a
 shipped bundle's manifest lacks, see ``add_dataset_figures``; ``--set psn_cimle.bank_pull=0.5
---out diverse_parts/weights/airplane`` sets a sampling setting, see ``set_fields``.)
+--out diverse_parts/weights/airplane`` sets a sampling setting, see ``set_fields``; ``--strip
+--out diverse_parts/weights/chair`` leaves out what only training reads, see ``strip_bundle``.)
 
 Copies every model a run holds in ``<run>/weights`` (pcn, localizer, localizer_geometry_only,
 decoder, psn_*, classifier, ...), each verified (sha256, rebuilt from its config) and copied
@@ -23,10 +24,15 @@ REQUIRED = ("pcn", "localizer", "localizer_geometry_only", "decoder")
 MAX_BYTES = 15 * 1024 * 1024
 
 
-def _copy_verified(src: Path, dst: Path, name: str) -> None:
+def _copy_verified(src: Path, dst: Path, name: str, inference_only: bool = True) -> None:
     """Copy model ``name`` (safetensors + JSON) after verifying the file against its sha256 and
-    rebuilding the model (catches a config that does not fit the tensors); save_module already
-    wrote fp16 safetensors, so the bytes are copied as they are."""
+    rebuilding the model (catches a config that does not fit the tensors). Into a bundle
+    (``inference_only``), without what only training reads (a cGAN's discriminator, a cDDPM's
+    online denoiser: 8.9 MB of the three bundles' 45.6); save_module already wrote fp16
+    safetensors, so the tensors kept are the same bytes."""
+    if inference_only:
+        weights.copy_for_inference(src, dst, name)
+        return
     weights.load_module(src, name)
     shutil.copy2(src / f"{name}.safetensors", dst / f"{name}.safetensors")
     shutil.copy2(src / f"{name}.json", dst / f"{name}.json")
@@ -110,7 +116,7 @@ def unpack(bundle: str | Path, run: str | Path) -> dict:
         raise SystemExit(f"{wdir} is not empty: unpack into a new run folder")
     wdir.mkdir(parents=True, exist_ok=True)
     for name in sorted(info["models"]):
-        _copy_verified(bundle, wdir, name)
+        _copy_verified(bundle, wdir, name, inference_only=False)
     (run / "dataset.json").write_text(json.dumps(info.get("dataset", {}), indent=2))
     (run / "timings.json").write_text(json.dumps(info.get("training_seconds", {}), indent=2,
                                                  sort_keys=True))
@@ -189,6 +195,23 @@ def _add_to_bundle(run: Path, bundle: Path, name: str, stage: str) -> dict:
         t = {**info.get("training_seconds", {}), stage: seconds}
         info["training_seconds"] = with_total(t) if "total" in t else t
     return _write_checked_manifest(bundle, info)
+
+
+def strip_bundle(bundle: str | Path) -> dict:
+    """Leave out of a bundle exported before ``_copy_verified`` did so what only training
+    reads, and rewrite its manifest; sampling is unchanged (the tensors kept are the same
+    bytes). Returns the manifest, with "stripped": the models that changed."""
+    bundle = Path(bundle)
+    info = json.loads((bundle / weights.MANIFEST).read_text())
+    weights.load_bundle(bundle)  # only a bundle that verifies is changed
+    names = sorted(info.get("models", {}))
+    with _put_back_on_failure([bundle / weights.MANIFEST] +
+                              [bundle / f"{n}{e}" for n in names for e in (".safetensors",
+                                                                           ".json")]):
+        stripped = [n for n in names if weights.copy_for_inference(bundle, bundle, n)]
+        man = _write_checked_manifest(bundle, info)
+    man["stripped"] = stripped
+    return man
 
 
 def set_fields(bundle: str | Path, items: list[str]) -> dict:
@@ -276,7 +299,16 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="NAME.FIELD=VALUE",
                     help="set a config field of bundle --out's model NAME (repeatable), e.g. "
                          "psn_cimle.bank_pull=0.5; weights unchanged; no --run")
+    ap.add_argument("--strip", action="store_true",
+                    help="leave out of bundle --out what only training reads (a bundle "
+                         "exported before exports did so); sampling unchanged; no --run")
     a = ap.parse_args(argv)
+    if a.strip:
+        before = sum(p.stat().st_size for p in Path(a.out).iterdir() if p.is_file())
+        man = strip_bundle(a.out)
+        print(f"stripped {', '.join(man['stripped']) or 'nothing'} in {a.out} "
+              f"({before / 1e6:.2f} -> {man['bytes'] / 1e6:.2f} MB)")
+        return 0
     if a.set:
         man = set_fields(a.out, a.set)
         print(f"set {json.dumps(man['set'])} in {a.out}")

@@ -27,6 +27,7 @@ import hashlib
 import importlib
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -160,8 +161,10 @@ def load_module(directory: str | os.PathLike, name: str, cls: type | None = None
     except Exception as e:  # noqa: BLE001
         raise WeightsError(f"{st}: unreadable safetensors ({e})") from None
     sd = model.state_dict()
-    if set(tensors) != set(sd):
-        missing = sorted(set(sd) - set(tensors))[:5]
+    # a bundle's file may leave out, whole, what only training reads (export drops it)
+    absent = set(sd) - set(tensors)
+    if set(tensors) - set(sd) or (absent and absent != set(training_only_keys(model))):
+        missing = sorted(absent)[:5]
         unexpected = sorted(set(tensors) - set(sd))[:5]
         raise WeightsError(f"{st}: tensors do not match {cls.__name__} "
                            f"(missing {missing}, unexpected {unexpected})")
@@ -170,8 +173,41 @@ def load_module(directory: str | os.PathLike, name: str, cls: type | None = None
             raise WeightsError(f"{st}: tensor {k} has shape {tuple(v.shape)}, "
                                f"model expects {tuple(sd[k].shape)}")
         tensors[k] = v.to(sd[k].dtype)
-    model.load_state_dict(tensors)
+    model.load_state_dict(tensors, strict=not absent)
+    if absent:
+        model.restore_training_only()
     return model.to(device).eval()
+
+
+def training_only_keys(model: nn.Module) -> list[str]:
+    """The state-dict keys under ``model.training_only``'s prefixes (a cGAN's discriminator,
+    a cDDPM's online denoiser beside its EMA): sampling never reads them."""
+    prefixes = tuple(getattr(model, "training_only", ()))
+    return [k for k in model.state_dict() if prefixes and k.startswith(prefixes)]
+
+
+def copy_for_inference(src: str | os.PathLike, dst: str | os.PathLike, name: str) -> bool:
+    """Copy model ``name`` from directory ``src`` to ``dst``, verified (sha256, rebuilt from its
+    config), without its training-only tensors; the tensors kept are the same bytes. Returns
+    whether any were left out (else the files are copied as they are)."""
+    src, dst = Path(src), Path(dst)
+    model = load_module(src, name)
+    drop = set(training_only_keys(model))
+    tensors = load_file(str(src / f"{name}.safetensors"))
+    if not drop & set(tensors):
+        if src.resolve() != dst.resolve():
+            for ext in (".safetensors", ".json"):
+                shutil.copy2(src / f"{name}{ext}", dst / f"{name}{ext}")
+        return False
+    st = dst / f"{name}.safetensors"
+    tmp = dst / f"{name}.safetensors.tmp"
+    save_file({k: v for k, v in tensors.items() if k not in drop}, str(tmp),
+              metadata={"name": name, "format": "pt"})
+    os.replace(tmp, st)
+    rec = _read_json(src / f"{name}.json")
+    rec["sha256"] = sha256_file(st)
+    _write_json(dst / f"{name}.json", rec)
+    return True
 
 
 def write_manifest(directory: str | os.PathLike, info: dict) -> dict:

@@ -76,6 +76,9 @@ class PSNBase(nn.Module):
     """Condition normalisation shared by all PSNs."""
 
     kind: str = ""
+    # state-dict prefixes only training needs: a bundle ships without them (weights.py), and a
+    # model loaded without them gets them from ``restore_training_only``
+    training_only: tuple[str, ...] = ()
 
     def __init__(self, config: PSNConfig):
         super().__init__()
@@ -92,6 +95,10 @@ class PSNBase(nn.Module):
 
     def norm_y(self, y: torch.Tensor) -> torch.Tensor:
         return (y - self.y_mean) / self.y_std
+
+    def restore_training_only(self) -> None:
+        """Called after loading weights that lack the ``training_only`` tensors: those keep
+        their fresh initialisation unless a kind can rebuild them from what it has."""
 
     def loss(self, y: torch.Tensor, z: torch.Tensor) -> dict[str, torch.Tensor]:
         raise NotImplementedError

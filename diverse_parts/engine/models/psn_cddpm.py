@@ -107,6 +107,9 @@ class Denoiser(nn.Module):
 
 class CDDPM(PSNBase):
     kind = "cddpm"
+    # sampling reads the EMA; the online denoiser only trains (a shipped cDDPM goes on from
+    # its EMA, see restore_training_only)
+    training_only = ("denoiser.",)
 
     def __init__(self, config: CDDPMConfig):
         super().__init__(config)
@@ -125,6 +128,10 @@ class CDDPM(PSNBase):
     def trainable_parameters(self):
         extra = [self.null_y] if hasattr(self, "null_y") else []
         return [*self.denoiser.parameters(), *extra]
+
+    @torch.no_grad()
+    def restore_training_only(self) -> None:
+        self.denoiser.load_state_dict(self.ema.state_dict())
 
     @torch.no_grad()
     def update_ema(self) -> None:

@@ -29,6 +29,8 @@ class CGANConfig(PSNConfig):
 
 class CGAN(PSNBase):
     kind = "cgan"
+    # sampling needs the generator only; fine-tuning a shipped cGAN starts a new discriminator
+    training_only = ("discriminator.",)
 
     def __init__(self, config: CGANConfig):
         super().__init__(config)
