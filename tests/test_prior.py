@@ -205,7 +205,7 @@ def test_prior_stage_fits_the_mixture_on_a_run(tmp_path):
         assert labels.eq(lab).all() and ((z >= 0) & (z <= 1)).all()
         # the box is the initial part's to keep (Session.initial_parts); centres stay inside
         assert ((s >= 0.02) & (s <= 1)).all() and (t.abs() < 0.5).all()
-    # the default, one Gaussian: the tempered draw the chair and airplane bundles use
+    # the default, one Gaussian: the tempered draw the chair bundle uses
     one = train_prior(tmp_path / "run", ds)
     assert one["prior_temperature"] == 0.8
     cfg = weights.load_module(tmp_path / "run" / "weights", "prior").config

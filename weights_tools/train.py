@@ -322,21 +322,20 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--prior-components", type=int, default=None, metavar="K",
                     help="prior stage: Gaussians per label (default 1: one Gaussian, drawn at "
                          "temperature 0.8 unless --prior-temperature says otherwise, the shipped "
-                         "chair's and airplane's; 16: a mixture sharing one covariance, whose "
-                         "within-cluster spread the shipped guitar's kernel prior uses)")
+                         "chair's; 16: a mixture sharing one covariance, whose within-cluster "
+                         "spread the shipped guitar's and airplane's kernel priors use)")
     ap.add_argument("--prior-temperature", type=float, default=None, metavar="T",
                     help="prior stage: scale of the code's noise when drawing (default 1.0 for "
-                         "a mixture, 0.8 for one Gaussian; the shipped airplane's one Gaussian "
-                         "is drawn at 1.0)")
+                         "a mixture, 0.8 for one Gaussian)")
     ap.add_argument("--prior-rows", type=int, default=0, metavar="N",
                     help="prior stage: a kernel prior, each label's draws around up to N of its "
                          "training rows (code and placement) instead of fitted centres (default "
-                         "0: fitted centres; the shipped guitar's: 400)")
+                         "0: fitted centres; the shipped guitar's and airplane's: 400)")
     ap.add_argument("--prior-bandwidth", type=float, default=0.0, metavar="H",
                     help="prior stage, with --prior-rows: the noise around a row, the "
                          "within-cluster spread (of --prior-components clusters) times H "
                          "(default 0: the rows' own codes and placements; the shipped guitar's: "
-                         "0.25)")
+                         "0.25, the airplane's 0.5, set by export --set prior.bandwidth=0.5)")
     ap.add_argument("--psn-config", action="append", default=[], metavar="KIND.FIELD=VALUE",
                     help="psn stage: override a PSN config field (repeatable), e.g. "
                          "cimle.samples=32; a saved PSN with another config is trained again")

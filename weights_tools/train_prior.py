@@ -4,7 +4,8 @@ One Gaussian per label drawn at temperature 0.8 by default, or with ``components
 mixture sharing one covariance, drawn at temperature 1 (see ``models.prior``). Session 16
 measured both (docs/RESULTS.md): the chair's default model and the airplane did better with the
 single Gaussian. The guitar ships a kernel prior (``rows`` 400, ``bandwidth`` 0.25 of its
-16-cluster spread; session 40): its mixture drew bodies unlike real ones."""
+16-cluster spread; session 40): its mixture drew bodies unlike real ones. The airplane ships one
+too (400 rows, bandwidth 0.5; session 41: its cDDPM's COV seed mean 51.4 -> 54.4)."""
 from __future__ import annotations
 
 from pathlib import Path
