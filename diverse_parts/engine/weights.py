@@ -3,6 +3,7 @@
 Layout of a weights directory (a run's ``weights/`` or an exported bundle)::
 
     <name>.safetensors   state dict; floating tensors stored as fp16, integer buffers kept
+                         (in a bundle, without what the model names ``training_only``)
     <name>.json          {"module": "models.pcn", "class": "PartAutoencoder",
                           "config_class": "AutoencoderConfig", "config": {...},
                           "sha256": "<of the .safetensors>"}
