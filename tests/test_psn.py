@@ -430,8 +430,8 @@ def test_a_bundle_ships_psns_without_what_only_training_reads(tmp_path):
     bundle.mkdir()
     old.mkdir()
     for kind in KINDS:
-        X._copy_verified(run, bundle, f"psn_{kind}")
-        X._copy_verified(run, old, f"psn_{kind}", inference_only=False)
+        weights.copy_verified(run, bundle, f"psn_{kind}")
+        weights.copy_verified(run, old, f"psn_{kind}", inference_only=False)
 
     def keys(d, kind):
         with safe_open(str(d / f"psn_{kind}.safetensors"), "pt") as f:

@@ -15,27 +15,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import shutil
 from pathlib import Path
 
 from diverse_parts.engine import weights
 
 REQUIRED = ("pcn", "localizer", "localizer_geometry_only", "decoder")
 MAX_BYTES = 15 * 1024 * 1024
-
-
-def _copy_verified(src: Path, dst: Path, name: str, inference_only: bool = True) -> None:
-    """Copy model ``name`` (safetensors + JSON) after verifying the file against its sha256 and
-    rebuilding the model (catches a config that does not fit the tensors). Into a bundle
-    (``inference_only``), without what only training reads (a cGAN's discriminator, a cDDPM's
-    online denoiser: 8.9 MB of the three bundles' 45.6); save_module already wrote fp16
-    safetensors, so the tensors kept are the same bytes."""
-    if inference_only:
-        weights.copy_for_inference(src, dst, name)
-        return
-    weights.load_module(src, name)
-    shutil.copy2(src / f"{name}.safetensors", dst / f"{name}.safetensors")
-    shutil.copy2(src / f"{name}.json", dst / f"{name}.json")
 
 
 def _run_json(run: Path, name: str) -> dict:
@@ -88,7 +73,7 @@ def export(run: str | Path, out: str | Path, category: str | None = None,
         if p.is_file() and (p.suffix in (".safetensors", ".json")):
             p.unlink()
     for n in names:
-        _copy_verified(src, out, n)
+        weights.copy_verified(src, out, n)
 
     metrics = {}
     for stage_metrics in _run_json(run, "metrics.json").values():
@@ -116,7 +101,7 @@ def unpack(bundle: str | Path, run: str | Path) -> dict:
         raise SystemExit(f"{wdir} is not empty: unpack into a new run folder")
     wdir.mkdir(parents=True, exist_ok=True)
     for name in sorted(info["models"]):
-        _copy_verified(bundle, wdir, name, inference_only=False)
+        weights.copy_verified(bundle, wdir, name, inference_only=False)
     (run / "dataset.json").write_text(json.dumps(info.get("dataset", {}), indent=2))
     (run / "timings.json").write_text(json.dumps(info.get("training_seconds", {}), indent=2,
                                                  sort_keys=True))
@@ -166,7 +151,7 @@ def add_to_bundle(run: str | Path, bundle: str | Path, name: str, stage: str) ->
 def _add_to_bundle(run: Path, bundle: Path, name: str, stage: str) -> dict:
     info = json.loads((bundle / weights.MANIFEST).read_text())
     weights.load_bundle(bundle)  # only a bundle that verifies is added to
-    _copy_verified(run / "weights", bundle, name)
+    weights.copy_verified(run / "weights", bundle, name)
     run_hash = _run_json(run, "dataset.json").get("hash")
     summary = dict(info.get("dataset") or {})
     had = summary.get("models_from", {})
@@ -198,7 +183,7 @@ def _add_to_bundle(run: Path, bundle: Path, name: str, stage: str) -> dict:
 
 
 def strip_bundle(bundle: str | Path) -> dict:
-    """Leave out of a bundle exported before ``_copy_verified`` did so what only training
+    """Leave out of a bundle exported before exports did so what only training
     reads, and rewrite its manifest; sampling is unchanged (the tensors kept are the same
     bytes). Returns the manifest, with "stripped": the models that changed."""
     bundle = Path(bundle)
@@ -208,7 +193,7 @@ def strip_bundle(bundle: str | Path) -> dict:
     with _put_back_on_failure([bundle / weights.MANIFEST] +
                               [bundle / f"{n}{e}" for n in names for e in (".safetensors",
                                                                            ".json")]):
-        stripped = [n for n in names if weights.copy_for_inference(bundle, bundle, n)]
+        stripped = [n for n in names if weights.copy_verified(bundle, bundle, n)]
         man = _write_checked_manifest(bundle, info)
     man["stripped"] = stripped
     return man

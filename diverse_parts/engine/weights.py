@@ -184,17 +184,22 @@ def training_only_keys(model: nn.Module) -> list[str]:
     """The state-dict keys under ``model.training_only``'s prefixes (a cGAN's discriminator,
     a cDDPM's online denoiser beside its EMA): sampling never reads them."""
     prefixes = tuple(getattr(model, "training_only", ()))
-    return [k for k in model.state_dict() if prefixes and k.startswith(prefixes)]
+    if not prefixes:
+        return []
+    return [k for k in model.state_dict() if k.startswith(prefixes)]
 
 
-def copy_for_inference(src: str | os.PathLike, dst: str | os.PathLike, name: str) -> bool:
+def copy_verified(src: str | os.PathLike, dst: str | os.PathLike, name: str,
+                  inference_only: bool = True) -> bool:
     """Copy model ``name`` from directory ``src`` to ``dst``, verified (sha256, rebuilt from its
-    config), without its training-only tensors; the tensors kept are the same bytes. Returns
-    whether any were left out (else the files are copied as they are)."""
+    config: catches a config that does not fit the tensors). With ``inference_only`` (into a
+    bundle), without what only training reads: a cGAN's discriminator and a cDDPM's online
+    denoiser were 8.9 MB of the three bundles' 45.6. The tensors kept are the same fp16 bytes.
+    Returns whether any were left out (else the files are copied as they are)."""
     src, dst = Path(src), Path(dst)
     model = load_module(src, name)
-    drop = set(training_only_keys(model))
-    tensors = load_file(str(src / f"{name}.safetensors"))
+    drop = set(training_only_keys(model)) if inference_only else set()
+    tensors = load_file(str(src / f"{name}.safetensors")) if drop else {}
     if not drop & set(tensors):
         if src.resolve() != dst.resolve():
             for ext in (".safetensors", ".json"):
