@@ -317,6 +317,31 @@ def test_run_time_gives_the_tables_and_the_model_metrics_apart():
     assert "tables of one" not in "\n".join(R.check_targets(r))
 
 
+def test_verdict_pass_chance_is_a_half_at_the_bar_and_firmer_with_margin_and_sets():
+    chance = R.verdict_pass_chance
+    assert chance(55.0, 3.0, 5) == pytest.approx(0.5)
+    assert chance(54.0, 3.0, 5) < 0.5 < chance(56.0, 3.0, 5)
+    # one set's sd 3, five sets: the mean's sd is 3 / sqrt(5), and 1.96 of it gives 97.5 %
+    assert chance(55.0 + 1.96 * 3.0 / 5 ** 0.5, 3.0, 5) == pytest.approx(0.975, abs=1e-3)
+    assert chance(56.0, 3.0, 10) > chance(56.0, 3.0, 5) > chance(56.0, 3.0, 1)
+    assert chance(55.0, 0.0, 5) == 1.0 and chance(54.9, 0.0, 5) == 0.0
+    with pytest.raises(ValueError):
+        chance(55.0, 3.0, 0)
+    # the COV target's line says it where the seed sets and their pool draws were scored
+    syn = {"cov_pct": 56.0, "jsd_e2": 1.0,
+           "seeds": {"cov_pct": {"mean": 54.0, "sd": 2.0, "values": [52, 53, 54, 55, 56]},
+                     "pool_draws": {"n": 100, "cov_pct": {"mean": 55.0, "sd": 3.0}}}}
+    r = {"psns": ["cddpm"], "synthesis": {"cddpm": syn, "training_set": {
+        "draws": {"n": 100, "cov_pct": {"mean": 58.6, "sd": 3.2}}}}}
+    lines = R.check_targets(r)
+    cov = next(i for i, ln in enumerate(lines) if ln.startswith("- COV >= 55"))
+    assert "MISSED (cddpm: 56 %" in lines[cov]
+    assert lines[cov + 1].startswith("  - how reliable this 5-set verdict is")
+    assert "passes it 50 % of the time, the training set's own shapes 99 %" in lines[cov + 1]
+    del syn["seeds"]["pool_draws"]  # one seed set's figures alone: nothing to say it from
+    assert not any("how reliable" in ln for ln in R.check_targets(r))
+
+
 def test_report_replaces_only_its_section(tmp_path):
     path = tmp_path / "RESULTS.md"
     path.write_text("# Results\n\nkeep me\n\n<!-- eval:chair:begin -->\nold\n"

@@ -3,6 +3,7 @@ the conventions, the targets of issue 8 checked, and the run time. Rendered from
 result dict alone (the rules it used travel in ``r["rules"]``), so a saved JSON re-renders."""
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -57,6 +58,20 @@ def _pct(v) -> str:
     return _f(v, ".0%")
 
 
+def verdict_pass_chance(mean: float, sd: float, sets: int, target: float = TARGET_COV
+                        ) -> float:
+    """Chance that the mean of ``sets`` independent 100-shape COVs, each normal with ``mean``
+    and ``sd`` (a pool's or the training set's draws), reaches ``target``: how often a sampler
+    that scores as those draws do passes a verdict read on ``sets`` seed sets. Why: one set's
+    COV moves by about 3 points, so a mean a point under the bar passes about as often as not."""
+    if sets < 1:
+        raise ValueError(f"sets must be >= 1, got {sets!r}")
+    if sd <= 0:
+        return float(mean >= target)
+    z = (target - mean) / (sd / math.sqrt(sets))
+    return 0.5 * math.erfc(z / math.sqrt(2.0))
+
+
 def check_targets(r: dict) -> list[str]:
     """One line per target: met / MISSED (or not measured), with the numbers."""
     out = []
@@ -105,6 +120,17 @@ def check_targets(r: dict) -> list[str]:
         out.append(f"- COV >= {TARGET_COV:.0f} % for the best PSN: "
                    f"{'met' if cov >= TARGET_COV else 'MISSED'} "
                    f"({best}: {b['cov_pct']:.0f} %{beside})")
+        if spread and pd_:
+            k = len(spread["values"])
+            pc = pd_["cov_pct"]
+            line = (f"  - how reliable this {k}-set verdict is: a sampler whose sets score as "
+                    f"{best}'s pool draws do ({pc['mean']:.1f} +- {pc['sd']:.1f} %) passes it "
+                    f"{100 * verdict_pass_chance(pc['mean'], pc['sd'], k):.0f} % of the time")
+            if dr:
+                tc = dr["cov_pct"]
+                line += (f", the training set's own shapes "
+                         f"{100 * verdict_pass_chance(tc['mean'], tc['sd'], k):.0f} %")
+            out.append(line + " (each set's COV taken as normal with that mean and spread)")
         ae = syn.get("imnet_baseline", {}).get("jsd_e2")
         out.append("- JSD below the whole-shape baseline's for the best PSN: " + (
             "not measured (no whole-shape baseline)" if ae is None else
