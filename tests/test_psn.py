@@ -252,6 +252,42 @@ def test_cddpm_guidance_widens_towards_the_unconditioned_spread(tmp_path):
     assert plain.sample(y0, 2).shape == (8, 2, d)  # guidance 1, the default, needs nothing
 
 
+def test_cddpm_temperature_widens_its_draws_and_leaves_them_as_they_were_at_1(tmp_path):
+    """The initial noise's scale: > 1 spreads a trained model's draws for one assembly wider,
+    < 1 narrower; at 1 the draws are those of a model without the setting, bit for bit; it is
+    saved with the config and refused when not positive."""
+    d = 8
+    g = torch.Generator().manual_seed(0)
+    y = torch.rand(512, d, generator=g)
+    z = (0.5 + 0.3 * torch.randn(512, d, generator=g)).clamp(0.05, 0.95)  # wide given y
+    small = dict(SMALL["cddpm"], hidden=128, latent_dim=d, cond_dim=d)
+    m = make_psn("cddpm", make_config("cddpm", **small))
+    m.set_condition_stats(y)
+    fit(m, y, z, 30, 64, 2e-3, seed=0)
+    y0 = y[:8]
+
+    def draws(t):
+        m.config.temperature = t
+        return m.sample(y0, 32, torch.Generator().manual_seed(0))
+
+    def spread(s):
+        return float((s - s.mean(1, keepdim=True)).norm(dim=-1).mean())
+
+    plain = draws(1.0)
+    assert torch.equal(plain, m.sample(y0, 32, torch.Generator().manual_seed(0)))
+    narrow, wide = spread(draws(0.5)), spread(draws(1.5))
+    assert narrow < spread(plain) < wide, (narrow, spread(plain), wide)
+    m.config.temperature = 1.5
+    weights.save_module(tmp_path, "psn_cddpm", m, m.config)
+    back = weights.load_module(tmp_path, "psn_cddpm")
+    assert back.config.temperature == 1.5
+    assert torch.allclose(back.sample(y0, 32, torch.Generator().manual_seed(0)), draws(1.5),
+                          atol=0.02)
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="temperature"):
+            make_config("cddpm", **small, temperature=bad)
+
+
 def test_sharpen_codes_moves_entries_to_their_own_corner():
     from diverse_parts.engine.models.psn import sharpen_codes
 

@@ -36,6 +36,9 @@ class CDDPMConfig(PSNConfig):
     ema_decay: float = 0.999
     cond_dropout: float = 0.0  # > 0: also learn the unconditioned model (classifier-free guidance)
     guidance: float = 1.0      # sampling weight w: v_null + w (v_cond - v_null); needs cond_dropout
+    # scale of the initial noise: DDIM at eta 0 maps it to a code deterministically, so > 1
+    # draws from wider in the learned distribution, < 1 nearer its modes (1: as trained)
+    temperature: float = 1.0
     lr: float = 5e-4
     epochs: int = 600
     batch_size: int = 256
@@ -45,6 +48,8 @@ class CDDPMConfig(PSNConfig):
         # refused here, before any training, rather than when the first suggestion is drawn
         if self.guidance != 1.0 and self.cond_dropout <= 0:
             raise ValueError("cDDPM guidance other than 1 needs cond_dropout > 0 in training")
+        if not self.temperature > 0:
+            raise ValueError(f"cDDPM temperature must be > 0, not {self.temperature!r}")
 
 
 def cosine_alpha_bar(timesteps: int, s: float = 0.008) -> torch.Tensor:
@@ -182,6 +187,8 @@ class CDDPM(PSNBase):
             return v_u + w * (v_c - v_u)
 
         x = torch.randn(b * n, c.latent_dim, generator=generator, device=y.device)
+        if c.temperature != 1.0:  # left alone at 1, so draws stay bit-identical to before it
+            x = x * c.temperature
         steps = steps or c.sample_steps
         ts = torch.linspace(c.timesteps, 0, steps + 1, device=y.device).round().long()
         for i in range(steps):
