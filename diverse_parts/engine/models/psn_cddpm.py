@@ -186,9 +186,8 @@ class CDDPM(PSNBase):
             v_c, v_u = both.chunk(2)
             return v_u + w * (v_c - v_u)
 
-        x = torch.randn(b * n, c.latent_dim, generator=generator, device=y.device)
-        if c.temperature != 1.0:  # left alone at 1, so draws stay bit-identical to before it
-            x = x * c.temperature
+        # times 1.0 is exact, so at the default the draws are bit for bit those from before it
+        x = torch.randn(b * n, c.latent_dim, generator=generator, device=y.device) * c.temperature
         steps = steps or c.sample_steps
         ts = torch.linspace(c.timesteps, 0, steps + 1, device=y.device).round().long()
         for i in range(steps):
