@@ -21,9 +21,8 @@ def two_label_bank(percentile=95.0, floor=FLOOR):
     held1 = base1[:20] + rng.normal(0, 0.1, (20, 8))
     codes = np.concatenate([base0, base1])
     labels = np.r_[np.zeros(40, int), np.ones(40, int)]
-    bank = PartCodeBank.fit(codes, labels, np.concatenate([held0, held1]),
-                            np.r_[np.zeros(20, int), np.ones(20, int)], ("a", "b"),
-                            percentile, floor)
+    bank = PartCodeBank.fit(codes, labels, ("a", "b"), np.concatenate([held0, held1]),
+                            np.r_[np.zeros(20, int), np.ones(20, int)], percentile, floor)
     return bank, codes, labels
 
 
@@ -63,6 +62,33 @@ def test_threshold_is_the_held_out_percentile_with_a_floor():
     floored = two_label_bank(floor=0.4)[0]
     assert floored.config.threshold == (0.4, 0.4)
     assert bank.plausible(np.full((2, 8), 0.25), [0, 1]).tolist() == [True, False]
+
+
+def leave_one_out_threshold(bank, lb, percentile=95.0):
+    """By hand: the percentile of each stored code's distance to the nearest other code of its
+    label, per-dimension RMS, at least the floor."""
+    own = bank.codes.numpy()[bank.label.numpy() == lb].astype(np.float64)
+    d = np.linalg.norm(own[:, None] - own[None], axis=2) / np.sqrt(own.shape[1])
+    np.fill_diagonal(d, np.inf)
+    return max(float(np.percentile(d.min(1), percentile)), bank.config.floor)
+
+
+def test_without_held_out_parts_a_threshold_is_the_codes_leave_one_out_percentile():
+    rng = np.random.default_rng(5)
+    # label 0 tight, label 1 four times as spread: their thresholds follow their own spreads
+    codes = np.concatenate([0.5 + rng.normal(0, 0.05, (60, 16)),
+                            0.5 + rng.normal(0, 0.2, (60, 16))]).clip(0, 1)
+    labels = np.r_[np.zeros(60, int), np.ones(60, int)]
+    bank = PartCodeBank.fit(codes, labels, ("a", "b"), floor=0.01)
+    for lb in (0, 1):
+        assert bank.config.threshold[lb] == pytest.approx(leave_one_out_threshold(bank, lb),
+                                                          abs=1e-6)
+    assert bank.config.threshold[1] > 2.5 * bank.config.threshold[0]
+    # about 95 % of fresh parts from the same spread fall within
+    fresh = np.concatenate([0.5 + rng.normal(0, 0.05, (400, 16)),
+                            0.5 + rng.normal(0, 0.2, (400, 16))]).clip(0, 1)
+    within = bank.plausible(fresh, np.r_[np.zeros(400, int), np.ones(400, int)]).mean()
+    assert 0.85 < within <= 1.0
 
 
 def test_bank_round_trips_through_a_weights_file(tmp_path):
@@ -158,6 +184,11 @@ def test_bank_stage_builds_from_a_runs_pcn_and_joins_a_bundle(tmp_path):
     assert got["part_bank_codes"] > 0
     assert set(got["part_bank_threshold"]) == {"body", "neck", "head"}
     assert all(t >= FLOOR for t in got["part_bank_threshold"].values())
+    # the thresholds come from the training parts alone (leave-one-out), not the test split
+    built = weights.load_module(run / "weights", "part_bank")
+    for lb, name in enumerate(built.config.labels):
+        assert got["part_bank_threshold"][name] == pytest.approx(
+            leave_one_out_threshold(built, lb), abs=1e-6)
     before = {p.name: p.read_bytes() for p in bundle.iterdir()}
     limit = export.MAX_BYTES
     try:

@@ -4,7 +4,10 @@
 writes ``<run>/weights/part_bank`` (``engine/models/part_bank.py``): the codes of the training
 split's parts as the run's PCN reconstructs them (each reconstruction encoded again, as
 ``pipeline.reconstruction_code`` encodes a candidate's), and per label the distance that the
-test split's parts stay within ``percentile`` % of the time. Nothing trains: it reads the pcn
+training parts stay within ``percentile`` % of the time, each measured to the nearest other
+training part (leave-one-out). The test split only checks it afterwards (how many test parts
+fall within): the evaluation scores bundles on those parts, so no shipped number is fitted to
+them. Nothing trains: it reads the pcn
 stage, so it must run again after that one and after ``reconstruction`` (not after
 ``placement`` or the PSNs).
 """
@@ -35,7 +38,8 @@ def reconstruction_codes(ae, data: PartData, idx: np.ndarray, device: str = "cpu
 def train_bank(run_dir: str | Path, data: PartData, ds, device: str = "cpu",
                percentile: float = PERCENTILE) -> dict:
     """Build and save ``<run>/weights/part_bank``; returns each label's threshold and the
-    fraction of test parts within it (the percentile, up to ties)."""
+    fraction of test parts within it (near the percentile when the training parts' spread is
+    the test parts' too)."""
     run_dir = Path(run_dir)
     ae = weights.load_module(run_dir / "weights", "pcn", device=device)
     labels = np.asarray(_get(ds, "parts", "label"), dtype=np.int64)
@@ -43,13 +47,13 @@ def train_bank(run_dir: str | Path, data: PartData, ds, device: str = "cpu",
     names = names or tuple(str(i) for i in range(int(labels.max()) + 1))
     train = reconstruction_codes(ae, data, data.train, device)
     test = reconstruction_codes(ae, data, data.test, device)
-    bank = PartCodeBank.fit(train, labels[data.train], test, labels[data.test], names, percentile)
+    bank = PartCodeBank.fit(train, labels[data.train], names, percentile=percentile)
     within = bank.plausible(test, labels[data.test])
     metrics = {"part_bank_threshold": dict(zip(names, bank.config.threshold)),
                "part_bank_test_within": round(float(within.mean()), 4),
                "part_bank_codes": int(bank.config.count)}
     weights.save_module(run_dir / "weights", "part_bank", bank, bank.config,
                         extra={"train": {"percentile": percentile, "parts": len(data.train),
-                                         "held_out": len(data.test)}})
+                                         "thresholds_from": "leave-one-out"}})
     _update_metrics(run_dir, "bank", metrics)
     return metrics

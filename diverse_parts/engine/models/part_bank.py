@@ -11,8 +11,10 @@ Selection ranks the candidates this bank calls implausible after the plausible o
 The codes are stored as bytes (a latent lies in (0, 1); 1/255 steps move a distance by far
 less than the thresholds' 0.1), which keeps a bundle under the size limit.
 Distances are per-dimension RMS (as ``FilterConfig.min_latent_distance``). A label's threshold
-is a percentile of its held-out parts' distances to the bank: a real part unseen in training
-lies within it that often.
+is a percentile of its own codes' leave-one-out distances (each training part to the nearest
+other one): a real part the bank has not seen lies within it about that often. The test split
+is left out of it, so the evaluation that scores a bundle on those parts is not read back by
+the bundle (bundles before session 43 took the percentile of the test parts' distances).
 """
 from __future__ import annotations
 
@@ -85,17 +87,20 @@ class PartCodeBank(nn.Module):
         return self.distance(z, labels) <= limit
 
     @classmethod
-    def fit(cls, codes: np.ndarray, labels: np.ndarray, held_codes: np.ndarray,
-            held_labels: np.ndarray, names: tuple[str, ...],
+    def fit(cls, codes: np.ndarray, labels: np.ndarray, names: tuple[str, ...],
+            held_codes: np.ndarray | None = None, held_labels: np.ndarray | None = None,
             percentile: float = PERCENTILE, floor: float = FLOOR) -> "PartCodeBank":
         """A bank of ``codes`` (the training split's parts); each label's threshold is the
-        ``percentile`` of its held-out parts' distances to the bank, at least ``floor``. A label
-        with fewer than 5 held-out parts takes its bank codes' leave-one-out distances instead;
-        one with fewer than 5 codes in all gets 1.0 (the latents lie in [0, 1]: everything
+        ``percentile`` of its bank codes' leave-one-out distances, at least ``floor``.
+        ``held_codes``/``held_labels``: take the percentile of those held-out parts' distances
+        to the bank instead (a label with fewer than 5 of them keeps the leave-one-out one). A
+        label with fewer than 5 codes in all gets 1.0 (the latents lie in [0, 1]: everything
         passes)."""
         quantised = np.clip(np.rint(np.asarray(codes, np.float64) * 255), 0, 255).astype(np.uint8)
         codes = quantised.astype(np.float32) / 255.0  # as saved and loaded
         labels = np.asarray(labels, np.int64)
+        if held_codes is None:
+            held_codes, held_labels = np.zeros((0, codes.shape[1]), np.float32), np.zeros(0)
         held_codes = np.asarray(held_codes, np.float32)
         held_labels = np.asarray(held_labels, np.int64)
         cfg = PartBankConfig(count=len(codes), latent_dim=codes.shape[1], labels=tuple(names),
