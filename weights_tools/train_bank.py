@@ -7,9 +7,8 @@ split's parts as the run's PCN reconstructs them (each reconstruction encoded ag
 training parts stay within ``percentile`` % of the time, each measured to the nearest other
 training part (leave-one-out). The test split only checks it afterwards (how many test parts
 fall within): the evaluation scores bundles on those parts, so no shipped number is fitted to
-them. Nothing trains: it reads the pcn
-stage, so it must run again after that one and after ``reconstruction`` (not after
-``placement`` or the PSNs).
+them. Nothing trains: it reads the pcn stage, so it must run again after that one and after
+``reconstruction`` (not after ``placement`` or the PSNs).
 """
 from __future__ import annotations
 
