@@ -92,7 +92,8 @@ def test_cimle_picks_nearest():
     y, z = torch.rand(5, D), torch.rand(5, D)
     noise = torch.randn(5, 6, m.config.noise_dim)
     fake, idx = m.nearest(y, z, noise)
-    brute = torch.tensor([min(range(6), key=lambda j: float((fake[i, j] - z[i]).norm())) for i in range(5)])
+    dist = (fake - z[:, None]).norm(dim=2).detach()  # [5, 6]: the brute-force reference
+    brute = torch.tensor([min(range(6), key=lambda j: float(dist[i, j])) for i in range(5)])
     assert torch.equal(idx, brute)
     loss = m.loss(y, z, noise=noise)["loss"]
     assert torch.allclose(loss, ((fake[torch.arange(5), idx] - z) ** 2).mean())
