@@ -122,8 +122,8 @@ def test_mdn_weights_get_gradient_and_sampling_follows_weights():
     # the likelihood really mixes: a point at component 1's mean gets log(0.3) + its density
     lp = m.log_prob(torch.rand(1, D), torch.full((1, D), 0.25))
     _, _, log_std = m.mixture(torch.rand(1, D))
-    expect = np.log(0.3) - float(log_std[0, 1].sum()) - 0.5 * D * np.log(2 * np.pi)
-    assert abs(float(lp) - expect) < 1e-2 * abs(expect)
+    expect = np.log(0.3) - float(log_std[0, 1].sum().detach()) - 0.5 * D * np.log(2 * np.pi)
+    assert abs(float(lp.detach()) - expect) < 1e-2 * abs(expect)
 
 
 def test_classifier_separable():
