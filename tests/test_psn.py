@@ -203,6 +203,16 @@ def test_train_psn_pipeline_and_resume(tmp_path):
     assert saved["samples"] == 7
     kept = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=other, configs=more)
     assert kept["cimle"]["skipped"]
+    # density weighting is a training setting: the same model learns from other draws
+    dense = {**more, "cimle": dict(more["cimle"], density_weight=2.0, density_k=2)}
+    runs = []
+    for c in (more, dense):
+        torch.manual_seed(0)  # the same initial weights for both
+        runs.append(train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=other, configs=c,
+                              overwrite=True, classifier=False)["cimle"]["min_of_k_dist"])
+    assert runs[0] != runs[1]
+    saved = json.loads((tmp_path / "weights" / "psn_cimle.json").read_text())["config"]
+    assert saved["density_weight"] == 2.0 and saved["density_k"] == 2
 
 
 def test_psn_config_flag_parses_and_refuses_bad_fields():
@@ -212,7 +222,8 @@ def test_psn_config_flag_parses_and_refuses_bad_fields():
         "cimle": {"samples": 16, "noise_dim": 8}, "cddpm": {"lr": 2e-4}}
     assert parse_psn_configs([]) == {}
     for bad in ("cimle.samples", "samples=16", "gan.samples=16", "cimle.smaples=16",
-                "cddpm.guidance=0.5"):  # guidance without cond_dropout: nothing to guide with
+                "cddpm.guidance=0.5",  # guidance without cond_dropout: nothing to guide with
+                "cddpm.density_weight=-1", "cimle.density_k=0"):
         with pytest.raises(SystemExit) as e:
             parse_psn_configs([bad])
         assert "--psn-config" in str(e.value)
@@ -513,3 +524,41 @@ def test_a_bundle_ships_psns_without_what_only_training_reads(tmp_path):
     (bad / "psn_cgan.json").write_text(json.dumps(rec))
     with pytest.raises(weights.WeightsError, match="missing.*discriminator"):
         weights.load_module(bad, "psn_cgan")
+
+
+def test_density_weights_favour_the_parts_in_sparse_regions_of_their_label():
+    from weights_tools.train_psn import density_weights
+
+    g = torch.Generator().manual_seed(0)
+    z = torch.cat([0.5 + 0.01 * torch.randn(5, D, generator=g),   # label 0: a tight cluster...
+                   torch.full((1, D), 0.9),                        # ...and one part far off it
+                   torch.rand(2, D, generator=g)])                 # label 1: only 2 parts
+    labels = np.array([0] * 6 + [1] * 2)
+    target = np.array([0, 0, 1, 2, 3, 4, 5, 5, 6, 7, 7])           # pairs, some parts twice
+    w = density_weights(z, labels, target, k=2, power=2.0)
+    assert w.shape == (len(target),)
+    # each label is learned as often as before: its pairs' weights average 1
+    assert float(w[:8].mean()) == pytest.approx(1.0) and torch.equal(w[8:], torch.ones(3))
+    far = torch.cdist(z[5:6], z[:5]).sort().values[0, 1] ** 2  # by hand: the 2nd nearest
+    near = torch.cdist(z[:1], z[1:6]).sort().values[0, 1] ** 2
+    assert float(w[6] / w[0]) == pytest.approx(float(far / near), rel=1e-4)
+    assert float(w[6]) > 5 * float(w[:6].max()) and torch.equal(w[6], w[7])
+    assert torch.allclose(density_weights(z, labels, target, 2, 0.0), torch.ones(len(target)))
+
+
+def test_pair_weights_decide_which_pairs_a_psn_learns_from():
+    # two modes; the pairs of the second weigh nothing, so the model only ever sees the first
+    g = torch.Generator().manual_seed(3)
+    y = torch.rand(256, D, generator=g)
+    centres = 0.2 + 0.6 * torch.rand(2, D, generator=g)
+    first = torch.arange(256) % 2 == 0
+    z = centres[(~first).long()] + 0.05 * (y - 0.5)
+
+    def share_first(weights):
+        m = make_psn("mdn", make_config("mdn", **SMALL["mdn"]))
+        fit(m, y, z, 20, 64, 1e-3, seed=0, pair_weights=weights)
+        s = m.sample(y[:64], 4, torch.Generator().manual_seed(0)).reshape(-1, D)
+        return float((torch.cdist(s, centres).argmin(1) == 0).float().mean())
+
+    assert share_first(first.float()) == 1.0
+    assert 0.2 < share_first(None) < 0.8  # unweighted, both modes come back

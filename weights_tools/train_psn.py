@@ -109,12 +109,14 @@ def _cosine(opt: torch.optim.Optimizer, total: int, floor: float = 0.1):
 def fit(model: torch.nn.Module, y: torch.Tensor, z: torch.Tensor, epochs: int, batch_size: int,
         lr: float, seed: int = 0, log_path: Path | None = None, desc: str = "",
         weight_decay: float = 0.0, eval_fn: Callable[[], dict] | None = None,
-        eval_every: int = 0) -> list[dict]:
+        eval_every: int = 0, pair_weights: torch.Tensor | None = None) -> list[dict]:
     """Train any PSN (or the classifier, with ``z`` = integer labels) on cached tensors.
 
     Handles each kind: the cGAN alternates its two optimisers through ``train_step``; the
     cDDPM optimises only its online denoiser and updates its EMA after each step; every other
-    model minimises ``loss(y, z)["loss"]``. Returns the per-epoch log records.
+    model minimises ``loss(y, z)["loss"]``. ``pair_weights`` [N]: each epoch draws its N pairs
+    with replacement in proportion to them (``density_weights``), instead of a permutation.
+    Returns the per-epoch log records.
     """
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
@@ -140,7 +142,8 @@ def fit(model: torch.nn.Module, y: torch.Tensor, z: torch.Tensor, epochs: int, b
     try:
         bar = tqdm(range(epochs), desc=desc, leave=False)
         for ep in bar:
-            perm = torch.randperm(n, generator=g)
+            perm = (torch.randperm(n, generator=g) if pair_weights is None else
+                    torch.multinomial(pair_weights, n, replacement=True, generator=g))
             sums: dict[str, float] = {}
             for s in range(steps_per_epoch):
                 idx = perm[s * batch_size:(s + 1) * batch_size]
@@ -174,6 +177,28 @@ def fit(model: torch.nn.Module, y: torch.Tensor, z: torch.Tensor, epochs: int, b
             log_f.close()
     model.eval()
     return records
+
+
+def density_weights(z_parts: torch.Tensor, part_labels: np.ndarray, target_part: np.ndarray,
+                    k: int, power: float) -> torch.Tensor:
+    """[N] weight of each pair (target part ``target_part[i]``): the distance from its target's
+    code to the k-th nearest code of another target part of the same label, to ``power``,
+    scaled to mean 1 over each label's pairs, so a label is learned as often as before. A label
+    with k or fewer parts weighs its pairs alike."""
+    target_part = np.asarray(target_part, dtype=np.int64)
+    labels = np.asarray(part_labels)[target_part]
+    w = np.ones(len(target_part))
+    for lb in np.unique(labels):
+        pairs = np.flatnonzero(labels == lb)
+        parts, of_pair = np.unique(target_part[pairs], return_inverse=True)
+        if len(parts) <= k:
+            continue
+        z = z_parts[torch.as_tensor(parts)].double()
+        d = torch.cdist(z, z)
+        d.fill_diagonal_(float("inf"))
+        wp = torch.kthvalue(d, k, dim=1).values.numpy()[of_pair] ** power
+        w[pairs] = wp / wp.mean()
+    return torch.as_tensor(w, dtype=torch.float32)
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -400,9 +425,13 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         model = make_psn(kind, cfg).to(dev)
         # fixed step budget: fewer epochs over a larger pair set (see PSNConfig.ref_pairs)
         epochs = max(1, round(cfg.epochs * epochs_scale * min(1.0, cfg.ref_pairs / max(1, y_tr.shape[0]))))
+        pair_w = None
+        if cfg.density_weight > 0:
+            pair_w = density_weights(zp, np.asarray(_get(dataset, "parts", "label")),
+                                     codes["train"].target_part, cfg.density_k, cfg.density_weight)
         t1 = time.perf_counter()
         fit(model, y_tr, z_tr, epochs, cfg.batch_size, cfg.lr, seed + i, ldir / f"{name}.jsonl",
-            kind, cfg.weight_decay)
+            kind, cfg.weight_decay, pair_weights=pair_w)
         train_s = time.perf_counter() - t1
         model = model.cpu()
         t2 = time.perf_counter()

@@ -60,6 +60,12 @@ class PSNConfig(ConfigBase):
     # real parts decode worse than samples (the autoencoder drops some chair pedestals' thin
     # star bases), that label may need less
     bank_pull_by_label: dict = field(default_factory=dict)
+    # training draws each pair with probability proportional to its target part's distance to
+    # the density_k-th nearest training part of its label, raised to this power (0: every pair
+    # alike): a PSN under-draws the parts in the sparse regions of its label's codes (the
+    # chair's stretcher legs), so those are learned more often
+    density_weight: float = 0.0
+    density_k: int = 5
 
     def __post_init__(self) -> None:
         # refused when set (--psn-config, export --set), not when the first suggestion is drawn
@@ -70,6 +76,9 @@ class PSNConfig(ConfigBase):
         pulls.update({f"bank_pull_by_label[{k!r}]": v for k, v in self.bank_pull_by_label.items()})
         for name, v in pulls.items():
             check_share(name, v)
+        if not self.density_weight >= 0 or self.density_k < 1:
+            raise ValueError("density_weight must be >= 0 and density_k >= 1, not "
+                             f"{self.density_weight!r} and {self.density_k!r}")
 
 
 class PSNBase(nn.Module):
