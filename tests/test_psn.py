@@ -562,3 +562,32 @@ def test_pair_weights_decide_which_pairs_a_psn_learns_from():
 
     assert share_first(first.float()) == 1.0
     assert 0.2 < share_first(None) < 0.8  # unweighted, both modes come back
+
+
+def test_cddpm_eta_adds_seeded_noise_per_step_and_draws_the_same_distribution():
+    """eta 1 (the ancestral step) draws other codes than eta 0 from the same generator, the
+    same ones again from the same seed, spread as the data are; 0, the default, is as before."""
+    d = 8
+    g = torch.Generator().manual_seed(0)
+    y = torch.rand(512, d, generator=g)
+    z = (0.5 + 0.15 * torch.randn(512, d, generator=g)).clamp(0.05, 0.95)
+    small = dict(SMALL["cddpm"], hidden=128, latent_dim=d, cond_dim=d)
+    m = make_psn("cddpm", make_config("cddpm", **small))
+    m.set_condition_stats(y)
+    fit(m, y, z, 30, 64, 2e-3, seed=0)
+    y0 = y[:8]
+    plain = m.sample(y0, 64, torch.Generator().manual_seed(0))
+    m.config.eta = 1.0
+    noisy = m.sample(y0, 64, torch.Generator().manual_seed(0))
+    assert torch.equal(noisy, m.sample(y0, 64, torch.Generator().manual_seed(0)))
+    assert (noisy - plain).abs().mean() > 0.02
+    data_sd = float(z.std(0).mean())
+    for s in (plain, noisy):
+        s = s.reshape(-1, d)
+        assert abs(float(s.mean()) - float(z.mean())) < 0.05
+        assert 0.7 * data_sd < float(s.std(0).mean()) < 1.3 * data_sd, (float(s.std(0).mean()), data_sd)
+    m.config.eta = 0.0
+    assert torch.equal(plain, m.sample(y0, 64, torch.Generator().manual_seed(0)))
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="eta"):
+            make_config("cddpm", eta=bad)

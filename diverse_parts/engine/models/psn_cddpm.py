@@ -6,8 +6,9 @@
   schedule), the condition standardised by the buffers of PSNBase (identical at sampling).
 - An EMA copy of the denoiser is kept as a submodule, so it is saved with the weights, and it
   is what ``sample`` uses.
-- Sampling: deterministic DDIM (eta = 0) over ``sample_steps`` evenly spaced steps, batched over
-  all B * n suggestions; the only randomness is the initial noise, drawn from ``generator``.
+- Sampling: DDIM over ``sample_steps`` evenly spaced steps, batched over all B * n suggestions;
+  deterministic by default (eta = 0: the only randomness is the initial noise, drawn from
+  ``generator``); ``eta`` > 0 adds fresh noise at each step, from the same generator.
 - Classifier-free guidance, optional: trained with ``cond_dropout`` > 0, the denoiser also learns
   the part distribution without its assembly (a learned null condition), and sampling blends the
   two predictions by ``guidance``: 1 is the plain conditional model, below 1 widens suggestions
@@ -39,6 +40,11 @@ class CDDPMConfig(PSNConfig):
     # scale of the initial noise: DDIM at eta 0 maps it to a code deterministically, so > 1
     # draws from wider in the learned distribution, < 1 nearer its modes (1: as trained)
     temperature: float = 1.0
+    # DDIM's stochasticity: 0 is deterministic (the initial noise decides the code), 1 adds
+    # the ancestral sampler's fresh noise at every step, which corrects a step's error instead
+    # of carrying it to the end (an under-trained denoiser's deterministic paths drift to the
+    # mean of its modes: hedged codes)
+    eta: float = 0.0
     lr: float = 5e-4
     epochs: int = 600
     batch_size: int = 256
@@ -50,6 +56,8 @@ class CDDPMConfig(PSNConfig):
             raise ValueError("cDDPM guidance other than 1 needs cond_dropout > 0 in training")
         if not self.temperature > 0:
             raise ValueError(f"cDDPM temperature must be > 0, not {self.temperature!r}")
+        if not 0 <= self.eta <= 1:
+            raise ValueError(f"cDDPM eta must be in [0, 1], not {self.eta!r}")
 
 
 def cosine_alpha_bar(timesteps: int, s: float = 0.008) -> torch.Tensor:
@@ -201,5 +209,11 @@ class CDDPM(PSNBase):
             else:
                 # re-derive eps from the clipped x0 so the trajectory stays consistent
                 eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt().clamp_min(1e-8)
-                x = ab_next.sqrt() * x0 + (1 - ab_next).sqrt() * eps
+                if c.eta > 0:  # DDIM's sigma (Song et al. eq. 16); eta 1 is the ancestral step
+                    sigma = c.eta * ((1 - ab_next) / (1 - ab) * (1 - ab / ab_next)).clamp_min(0).sqrt()
+                    noise = torch.randn(x.shape, generator=generator, device=x.device)
+                    x = (ab_next.sqrt() * x0 + (1 - ab_next - sigma ** 2).clamp_min(0).sqrt() * eps
+                         + sigma * noise)
+                else:
+                    x = ab_next.sqrt() * x0 + (1 - ab_next).sqrt() * eps
         return ((x + 1) / 2).clamp(0, 1).view(b, n, c.latent_dim)
