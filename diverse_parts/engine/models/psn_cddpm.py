@@ -41,9 +41,8 @@ class CDDPMConfig(PSNConfig):
     # draws from wider in the learned distribution, < 1 nearer its modes (1: as trained)
     temperature: float = 1.0
     # DDIM's stochasticity: 0 is deterministic (the initial noise decides the code), 1 adds
-    # the ancestral sampler's fresh noise at every step, which corrects a step's error instead
-    # of carrying it to the end (an under-trained denoiser's deterministic paths drift to the
-    # mean of its modes: hedged codes)
+    # the ancestral sampler's fresh noise at every step, so a step's error need not carry to
+    # the end (the chair's deterministic draws hedge: 41 % of entries mid-way, 39 % at 1)
     eta: float = 0.0
     lr: float = 5e-4
     epochs: int = 600
