@@ -208,11 +208,9 @@ class CDDPM(PSNBase):
             else:
                 # re-derive eps from the clipped x0 so the trajectory stays consistent
                 eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt().clamp_min(1e-8)
-                if c.eta > 0:  # DDIM's sigma (Song et al. eq. 16); eta 1 is the ancestral step
-                    sigma = c.eta * ((1 - ab_next) / (1 - ab) * (1 - ab / ab_next)).clamp_min(0).sqrt()
-                    noise = torch.randn(x.shape, generator=generator, device=x.device)
-                    x = (ab_next.sqrt() * x0 + (1 - ab_next - sigma ** 2).clamp_min(0).sqrt() * eps
-                         + sigma * noise)
-                else:
-                    x = ab_next.sqrt() * x0 + (1 - ab_next).sqrt() * eps
+                # DDIM's sigma (Song et al. eq. 16): 0 at eta 0, the ancestral step's at eta 1
+                sigma = c.eta * ((1 - ab_next) / (1 - ab) * (1 - ab / ab_next)).clamp_min(0).sqrt()
+                x = ab_next.sqrt() * x0 + (1 - ab_next - sigma ** 2).clamp_min(0).sqrt() * eps
+                if c.eta > 0:  # only then is fresh noise drawn: eta 0 samples as before
+                    x = x + sigma * torch.randn(x.shape, generator=generator, device=x.device)
         return ((x + 1) / 2).clamp(0, 1).view(b, n, c.latent_dim)
