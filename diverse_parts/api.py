@@ -26,7 +26,7 @@ from .blender import jobs
 from .blender import scene as dp_scene
 from .blender.preferences import session_options
 from .engine.assembly import Assembly, AssemblyError, Frame
-from .engine.pipeline import Suggestion
+from .engine.pipeline import MAX_N, Suggestion
 from .engine.session import CATEGORIES, CategoryError, Session, SynthesizedShape
 from .engine.weights import WeightsError
 
@@ -77,13 +77,15 @@ def shape_seed(seed: int, k: int) -> int:
 
 
 def synthesize_shape(sess: Session, k: int, model: str = "cimle", iterations: int | None = None,
-                     seed: int = 0, resolution: int = 64, retries: int = 2) -> SynthesizedShape:
-    """Shape k of a seeded batch: one initial part, then ``iterations`` automated rounds;
-    grown again up to ``retries`` times while a part is left off the rest."""
+                     seed: int = 0, resolution: int = 64, retries: int = 2,
+                     choose_from: int = 1) -> SynthesizedShape:
+    """Shape k of a seeded batch: one initial part, then ``iterations`` automated rounds, each
+    keeping one of ``choose_from`` suggestions at random; grown again up to ``retries`` times
+    while a part is left off the rest."""
     check_model(sess, model)
     its = typical_parts(sess) - 1 if iterations is None else int(iterations)
     return sess.synthesize(iterations=its, branching=1, seed=shape_seed(seed, k), model=model,
-                           resolution=resolution, retries=retries)[0]
+                           resolution=resolution, retries=retries, choose_from=choose_from)[0]
 
 
 # ---- shape collections ---------------------------------------------------------------------
@@ -142,7 +144,8 @@ def _parent_collection(collection: bpy.types.Collection | str | None) -> bpy.typ
 def generate_shapes(category: str, model: str = "cimle", count: int = 1,
                     iterations: int | None = None, seed: int = 0,
                     collection: bpy.types.Collection | str | None = None,
-                    resolution: int = 64, retries: int = 2) -> list[bpy.types.Collection]:
+                    resolution: int = 64, retries: int = 2, choose_from: int = 1
+                    ) -> list[bpy.types.Collection]:
     """Automated iterative synthesis (``Session.synthesize``): ``count`` shapes, each a new
     collection ``<category>_<k>`` (k = 0..count-1) inside ``collection`` (default: the
     scene's), with one mesh object per part named ``<collection>_<label>`` and coloured by label.
@@ -153,17 +156,24 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
     real part is grown again from a seed derived from its own, up to this many times (0:
     never). A shape still so after them says what in its collection's "dp_faults" property
     ("legs off the rest").
+    ``choose_from``: each round shows this many suggestions and keeps one at random, as an
+    artist picking among the sidebar's would (1, the default: the round's first pick, an
+    ordinary sample of the model; more: one of a farthest-point spread).
     """
     if not isinstance(count, int) or count < 1:
         raise DiversePartsError(f"count must be a positive integer, got {count!r}")
     if not isinstance(retries, int) or retries < 0:
         raise DiversePartsError(f"retries must be a non-negative integer, got {retries!r}")
+    if not isinstance(choose_from, int) or not 1 <= choose_from <= MAX_N:
+        raise DiversePartsError(f"choose_from must be an integer from 1 to {MAX_N}, "
+                                f"got {choose_from!r}")
     sess = session(category)
     check_model(sess, model)
     parent = _parent_collection(collection)
     out = []
     for k in range(count):
-        shape = synthesize_shape(sess, k, model, iterations, seed, resolution, retries)
+        shape = synthesize_shape(sess, k, model, iterations, seed, resolution, retries,
+                                 choose_from)
         out.append(shape_collection(  # faults the regrowths left are named on it
             f"{category}_{k:04d}", [(p.verts, p.faces, p.label) for p in shape.parts],
             parent, category, layout_offset(k), faults=shape.faults(), seed=seed, model=model))

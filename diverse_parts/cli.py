@@ -136,6 +136,10 @@ def _generate_parser() -> argparse.ArgumentParser:
     p.add_argument("--retries", type=int, default=2,
                    help="grow a shape again, up to this many times, while a part is left off "
                         "the rest (default 2; 0: never)")
+    p.add_argument("--choose-from", type=int, default=1, metavar="N",
+                   help="each round shows N suggestions and keeps one at random, as an artist "
+                        "picking among the sidebar's would (default 1: the round's first pick, "
+                        "an ordinary sample of the model)")
     p.add_argument("--shard", default=None, help="I/N: only shapes k with k %% N == I")
     p.add_argument("--out", required=True, type=Path)
     return p
@@ -211,6 +215,10 @@ def generate(argv: list[str]) -> int:
         raise CLIError(f"--iterations must be >= 0, got {args.iterations}", EXIT_USAGE)
     if args.retries < 0:
         raise CLIError(f"--retries must be >= 0, got {args.retries}", EXIT_USAGE)
+    from .engine.pipeline import MAX_N
+
+    if not 1 <= args.choose_from <= MAX_N:
+        raise CLIError(f"--choose-from must be 1..{MAX_N}, got {args.choose_from}", EXIT_USAGE)
     import bpy
 
     from . import api
@@ -228,14 +236,15 @@ def generate(argv: list[str]) -> int:
         name = f"{args.category}_{k:04d}"
         params = {"category": args.category, "model": args.model, "seed": args.seed,
                   "k": k, "iterations": iterations, "resolution": args.resolution,
-                  "retries": args.retries}
+                  "retries": args.retries,
+                  **({"choose_from": args.choose_from} if args.choose_from != 1 else {})}
         rec = shape_record(out, name, params)
         if rec is not None:
             parts, skipped = load_parts(out, name), skipped + 1
             faults = list(rec.get("faults") or [])
         else:
             shape = api.synthesize_shape(sess, k, args.model, iterations, args.seed,
-                                         args.resolution, args.retries)
+                                         args.resolution, args.retries, args.choose_from)
             parts = [(p.verts, p.faces, p.label) for p in shape.parts]
             faults = shape.faults()
         coll = api.shape_collection(name, parts, scene.collection, args.category,

@@ -99,6 +99,23 @@ def test_a_rerun_resumes_and_changes_nothing(runs):
     assert {p.name: p.read_bytes() for p in one.glob("chair_*")} == before
 
 
+def test_a_rerun_choosing_among_more_suggestions_makes_the_shapes_again(runs, tmp_path, capsys):
+    """``--choose-from 4`` (each round keeps one of 4 suggestions at random) is part of a
+    shape's record, so a resumed folder made with the default does not count as complete."""
+    import shutil
+
+    one, _ = runs
+    again = tmp_path / "again"
+    shutil.copytree(one, again)
+    capsys.readouterr()
+    assert dp_main(["generate", *SMALL, "--choose-from", "4", "--out", str(again)]) == 0
+    assert "2 shapes made, 0 already complete" in capsys.readouterr().out
+    for k in range(2):
+        rec = json.loads((again / f"chair_000{k}.json").read_text())
+        assert rec["params"]["choose_from"] == 4
+        assert "choose_from" not in json.loads((one / f"chair_000{k}.json").read_text())["params"]
+
+
 def test_blend_reopens_with_collections_parts_and_labels(runs):
     one, _ = runs
     parts = _blend_parts(one / "shapes.blend")
@@ -212,6 +229,8 @@ def test_bad_inputs_fail_clearly_and_leave_nothing(runs, tmp_path, capsys):
         ["generate", "--category", "chair", "--model", "nope", "--out", str(out)], capsys)
     assert "--retries must be >= 0" in _fails(
         ["generate", "--category", "chair", "--retries", "-1", "--out", str(out)], capsys)
+    assert "--choose-from must be 1..64" in _fails(
+        ["generate", "--category", "chair", "--choose-from", "0", "--out", str(out)], capsys)
     assert not out.exists()
     blocker = tmp_path / "a_file"
     blocker.write_text("")
@@ -235,6 +254,8 @@ def test_bad_inputs_fail_clearly_and_leave_nothing(runs, tmp_path, capsys):
         api.generate_shapes("chair", model="nope")
     with pytest.raises(api.DiversePartsError, match="retries must be"):
         api.generate_shapes("chair", retries=-1)
+    with pytest.raises(api.DiversePartsError, match="choose_from must be"):
+        api.generate_shapes("chair", choose_from=65)
 
 
 def test_typical_parts_is_the_bundles_most_common_part_count():

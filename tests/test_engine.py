@@ -195,6 +195,41 @@ def test_a_shape_left_with_a_part_off_is_grown_again(session):
         session.synthesize(iterations=1, seed=seed, retries=-1)
 
 
+def test_synthesis_keeps_one_of_the_suggestions_a_round_shows_at_random(session):
+    """``choose_from`` 4: each round shows 4 suggestions and the automated choice keeps one at
+    random (the paper's randomized selection). The part added is one of those the same round,
+    played by hand, shows, and over six seeds not always its first; ``choose_from`` 1 keeps
+    the first pick of a one-suggestion round, as synthesis always did."""
+    from diverse_parts.engine.assembly import Frame
+    from diverse_parts.engine.session import round_seed
+
+    def by_hand(start, seed: int, n: int, label: str):
+        asm = Assembly([start.as_part()], Frame((0.0, 0.0, 0.0), 1.0))
+        return session.suggest(asm, n=n, model="cddpm", seed=round_seed(seed, 0, 0),
+                               label=(label,)).suggestions
+
+    picked = []
+    for seed in range(6):
+        start = session.initial_parts(1, seed=seed, label="seat")[0]
+        leaf = session.synthesize(iterations=1, seed=seed, model="cddpm", retries=0,
+                                  start=start, choose_from=4)[0]
+        added = leaf.parts[1]
+        shown = by_hand(start, seed, 4, added.label)
+        same = [i for i, s in enumerate(shown) if np.array_equal(s.latent, added.latent)]
+        assert len(same) == 1 and np.array_equal(shown[same[0]].verts, added.verts)
+        picked.append(same[0])
+    assert len(set(picked)) > 1, picked
+    first = session.synthesize(iterations=1, seed=0, model="cddpm", retries=0,
+                               start=session.initial_parts(1, seed=0, label="seat")[0])[0]
+    again = session.synthesize(iterations=1, seed=0, model="cddpm", retries=0, choose_from=1,
+                               start=session.initial_parts(1, seed=0, label="seat")[0])[0]
+    one = by_hand(first.parts[0], 0, 1, first.parts[1].label)
+    assert np.array_equal(first.parts[1].latent, one[0].latent)
+    assert np.array_equal(again.parts[1].verts, first.parts[1].verts)
+    with pytest.raises(AssemblyError, match="choose_from"):
+        session.synthesize(iterations=1, seed=0, choose_from=0)
+
+
 def test_a_round_can_ask_for_any_of_several_labels(session):
     rnd = session.suggest(Assembly([seat()]), n=6, seed=3, label=("back", "legs"))
     assert rnd.label == ("back", "legs")

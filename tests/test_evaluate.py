@@ -19,6 +19,7 @@ from tests.meshes import cube
 from weights_tools import baselines as B
 from weights_tools import eval_report as R
 from weights_tools import evaluate as E
+from weights_tools import metrics as M
 from weights_tools.dataset import load_dataset, preprocess
 from weights_tools.shapes import Part, Shape
 
@@ -386,7 +387,7 @@ def test_cli_on_three_shapes(tmp_path):
                  "--sections", "diversity,synthesis,placement,models",
                  "--retrieval-pairs-per-shape", "2", "--baseline-seconds", "5", "--workers", "2",
                  "--train-baselines", "--baseline-dir", str(tmp_path / "baselines"),
-                 "--synthesis-retries", "1"])
+                 "--synthesis-retries", "1", "--synthesis-choose", "2"])
     assert rc == 0
     r = json.loads(out.read_text())
     assert r["category"] == "chair"
@@ -412,6 +413,10 @@ def test_cli_on_three_shapes(tmp_path):
             f"{row['parts_off']['shapes']} / {row['parts_off']['of']} |") in report
     assert f"| {row['parts_off']['unlike_shapes']} / {row['parts_off']['of']} |" in report
     assert "--synthesis-start train" not in report  # the paper's loop: initial parts drawn
+    assert r["details"]["rules"]["synthesis_choose"] == 2
+    assert "keeps one at random (`--synthesis-choose 2`)" in report
+    first_pick = {**r["details"], "rules": {**r["details"]["rules"], "synthesis_choose": 1}}
+    assert "Each round keeps its first pick" in R.render_section("chair", first_pick)
     r["details"]["rules"]["synthesis_start"] = "train"  # a block of real starts says so
     assert "`--synthesis-start train`" in R.render_section("chair", r["details"])
     r["details"]["rules"]["synthesis_start"] = "decoded"
@@ -439,9 +444,26 @@ def test_cli_on_three_shapes(tmp_path):
                  "--json", str(out1), "--n", "3", "--psn", "cimle", "--workers", "1",
                  "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
                  "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines"),
-                 "--synthesis-seeds", "2", "--merge-into", str(out), "--synthesis-retries", "1"])
+                 "--synthesis-seeds", "2", "--merge-into", str(out), "--synthesis-retries", "1",
+                 "--synthesis-choose", "2", "--save-shapes", str(tmp_path / "shapes.npz")])
     assert rc == 0
     r1 = json.loads(out1.read_text())
+    # the saved point sets are the ones scored: the test shapes, each seed set's syntheses
+    saved = np.load(tmp_path / "shapes.npz")
+    assert saved["test"].shape == (3, E.SURFACE_POINTS, 3)
+    assert list(saved["test_shapes"]) == list(load_dataset(data).test_shapes[:3])
+    for j in (0, 1):
+        assert saved[f"cimle_{j}"].shape == (int(saved[f"cimle_{j}_ok"].sum()),
+                                             E.SURFACE_POINTS, 3)
+    d = M.chamfer_matrix(saved["cimle_0"], saved["test"])
+    assert 100 * M.coverage(d) == pytest.approx(r1["synthesis"]["cimle"]["cov"])
+    # each round showed 2 suggestions and kept one at random, in the workers as here
+    assert "--synthesis-choose 2" in r1["details"]["command"]
+    small = load_dataset(data)
+    here = E.synth_shapes(E.open_session("chair", bundle), small, small.test_shapes[:1],
+                          "cimle", retries=1, choose=2)[0]
+    if saved["cimle_0_ok"][0]:
+        assert np.array_equal(here.points.astype(np.float32), saved["cimle_0"][0])
     # merged into the full run's JSON: cIMLE's spread and the training set's draws join it,
     # every other figure stays the full run's
     merged = json.loads(out.read_text())

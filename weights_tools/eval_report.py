@@ -29,6 +29,16 @@ TARGET_PQ = 3.5
 TARGET_SD_CIMLE = 2.0
 TARGET_MINUTES = 20.0  # the paper's tables of one category, on this machine
 # what a block grown from other initial parts than the prior's says under its synthesis table
+def choice_note(choose: int) -> str:
+    """How each synthesis round's part was chosen (``--synthesis-choose``)."""
+    if choose <= 1:
+        return (" Each round keeps its first pick, an ordinary sample of the PSN (the first of "
+                "its farthest-point suggestions).")
+    return (f" Each round shows {choose} suggestions (farthest-point, as the sidebar does) and "
+            f"keeps one at random (`--synthesis-choose {choose}`), the paper's randomized "
+            "choice.")
+
+
 START_NOTES = {
     "train": (" The PSNs' shapes grow from real training parts (`--synthesis-start train`: a "
               "training shape's first-label part at its true placement), not from the latent "
@@ -250,7 +260,8 @@ def render_section(category: str, r: dict) -> str:
               "512 points) to the nearest training shape; copies: share closer than "
               f"{r.get('copy_threshold_cd', float('nan')):.4g} (the 5th percentile of the test "
               "shapes' own nearest-training CD, so about 5 % for held-out real shapes)."
-              + START_NOTES.get(rules.get("synthesis_start"), ""), "",
+              + START_NOTES.get(rules.get("synthesis_start"), "")
+              + choice_note(int(rules.get("synthesis_choose", 1))), "",
               "| method | COV % | MMD x10^3 | JSD x10^2 | 1-NNA % | novelty NN x10^3 | copies % "
               "| paper COV / MMD / JSD |", "|---|---|---|---|---|---|---|---|"]
         paper = PAPER_SYNTH.get(category, {})

@@ -421,19 +421,20 @@ def synthesis_start(session, ds, k: int, start: str):
 
 def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
                  ranks: Sequence[int] | None = None, offset: int = 0, retries: int = 0,
-                 start: str = "prior") -> list[Synthesized | None]:
+                 start: str = "prior", choose: int = 1) -> list[Synthesized | None]:
     """Synthesized shapes (None where synthesis failed); the k-th has the k-th test shape's
     part count and seed k + ``offset`` (``ranks``, default 0..). ``retries``: the add-on's
     regrowth of a shape left with a part off (``Session.synthesize``); 0, the default, is the
     paper's loop, each shape grown once. ``start``: where initial parts come from
-    (``synthesis_start``)."""
+    (``synthesis_start``). ``choose``: each round shows that many suggestions and keeps one at
+    random (``Session.synthesize``'s ``choose_from``; 1 keeps the round's first pick)."""
     out: list[Synthesized | None] = []
     for k, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
         k = int(k) + int(offset)
         n_parts = len(ds.parts_of_shape(int(sh)))
         try:
             leaf = session.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn,
-                                      retries=retries,
+                                      retries=retries, choose_from=choose,
                                       start=synthesis_start(session, ds, k, start))[0]
         except AssemblyError:
             out.append(None)
@@ -795,11 +796,11 @@ def _worker_rounds(psn: str, ranks: list[int], shapes: list[int], bank: PartBank
 
 
 def _worker_synth(psn: str, ranks: list[int], shapes: list[int], offset: int = 0,
-                  retries: int = 0, start: str = "prior"
+                  retries: int = 0, start: str = "prior", choose: int = 1
                   ) -> tuple[list[Synthesized | None], float]:
     w, t0 = _WORKER, time.perf_counter()
     out = synth_shapes(w["session"], w["ds"], np.asarray(shapes), psn, ranks, offset, retries,
-                       start)
+                       start, choose)
     return out, time.perf_counter() - t0
 
 
@@ -863,11 +864,11 @@ class Workers:
                             psn, shapes, bank, initial)
 
     def synth(self, psn: str, shapes: np.ndarray, offset: int = 0, retries: int = 0,
-              start: str = "prior") -> Pending:
+              start: str = "prior", choose: int = 1) -> Pending:
         return self._submit(_worker_synth,
-                            lambda se, ds, sh, p, off, rt, sr: synth_shapes(
-                                se, ds, sh, p, offset=off, retries=rt, start=sr),
-                            psn, shapes, offset, retries, start)
+                            lambda se, ds, sh, p, off, rt, sr, ch: synth_shapes(
+                                se, ds, sh, p, offset=off, retries=rt, start=sr, choose=ch),
+                            psn, shapes, offset, retries, start, choose)
 
     def close(self) -> None:
         if self.pool is not None:
@@ -928,6 +929,7 @@ def run(args) -> dict:
                        "misplaced_translation": MISPLACED_T, "misplaced_scale": MISPLACED_S,
                        "synthesis_retries": int(getattr(args, "synthesis_retries", 0)),
                        "synthesis_start": getattr(args, "synthesis_start", "prior"),
+                       "synthesis_choose": int(getattr(args, "synthesis_choose", 1)),
                        "initial_part": getattr(args, "initial_part", "first")}
     st = RunState(args, ds, session, psns, ds.test_shapes[:n], result, {})
     sections = set(args.sections.split(","))
@@ -947,7 +949,8 @@ def run(args) -> dict:
             # Every PSN job is queued first, syntheses before rounds: this process scores the
             # syntheses (and plays the baselines) while the workers go on with the rounds.
             syn_jobs = {psn: [st.workers.synth(psn, st.shapes, SEED_STRIDE * j,
-                                               args.synthesis_retries, args.synthesis_start)
+                                               args.synthesis_retries, args.synthesis_start,
+                                               args.synthesis_choose)
                               for j in range(args.synthesis_seeds)]
                         for psn in psns} if "synthesis" in sections else {}
             div_jobs = {}
@@ -1040,9 +1043,14 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
                              "training": info, "trained_in_this_run": trained}
     st.lap("synthesis_imnet_baseline", t0)
     psn_rows = {}
+    # --save-shapes: every point set scored, for looking at shapes one by one afterwards
+    saved = {"test": ctx.test, "test_shapes": np.asarray(st.shapes),
+             "training_set_shapes": np.asarray(train_pick)}
     for psn in st.psns:
         first, *more = jobs[psn]
         sets = first.result()
+        saved[f"{psn}_0"] = stack_synthesized(sets)[0]
+        saved[f"{psn}_0_ok"] = np.array([x is not None for x in sets])
         gen, failed = stack_synthesized(sets)
         st.worker_time(f"synthesis_{psn}", first)
         t0 = time.perf_counter()
@@ -1051,8 +1059,11 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
         st.lap(f"synthesis_{psn}_scoring", t0)
         if more:
             runs, pool = [psn_rows[psn]], [gen]
-            for job in more:
-                pool.append(stack_synthesized(job.result())[0])
+            for j, job in enumerate(more, 1):
+                got = job.result()
+                pool.append(stack_synthesized(got)[0])
+                saved[f"{psn}_{j}"] = pool[-1]
+                saved[f"{psn}_{j}_ok"] = np.array([x is not None for x in got])
                 runs.append(score_synthesis(pool[-1], ctx))
             st.timings[f"workers_synthesis_{psn}_seeds"] = sum(j.seconds for j in more)
             psn_rows[psn]["seeds"] = seed_spread(runs)
@@ -1062,6 +1073,12 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
             psn_rows[psn]["seeds"]["pool_draws"] = reference_draws(
                 np.concatenate(pool), ctx.test, n, target_cov=TARGET_COV)
             st.lap(f"synthesis_{psn}_pool_draws", t0)
+    if getattr(args, "save_shapes", None):
+        Path(args.save_shapes).parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(args.save_shapes, **{k: np.asarray(v, np.float32)
+                                                 if v.dtype.kind == "f" else v
+                                                 for k, v in saved.items()})
+        log(f"wrote the scored point sets to {args.save_shapes}")
     # the PSNs first, as the tables list them
     return {**psn_rows, **syn}
 
@@ -1136,6 +1153,8 @@ def command_line(args) -> str:
         parts.append(f"--synthesis-seeds {args.synthesis_seeds}")
     if getattr(args, "synthesis_retries", 0):
         parts.append(f"--synthesis-retries {args.synthesis_retries}")
+    if getattr(args, "synthesis_choose", 1) != 1:
+        parts.append(f"--synthesis-choose {args.synthesis_choose}")
     if getattr(args, "initial_part", "first") != "first":
         parts.append(f"--initial-part {args.initial_part}")
     if getattr(args, "synthesis_start", "prior") != "prior":
@@ -1189,6 +1208,14 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    help="grow a synthesized shape again, up to R times, while a part is left "
                    "off the rest, as the add-on's generate does (default 0: the paper's loop, "
                    "every shape grown once, which the tables report)")
+    p.add_argument("--synthesis-choose", type=int, default=1, metavar="N",
+                   help="each synthesis round shows N suggestions and keeps one at random, as "
+                   "an artist choosing among the sidebar's would (default 1: the round's "
+                   "first pick, an ordinary sample of the PSN)")
+    p.add_argument("--save-shapes", metavar="FILE.npz",
+                   help="write the synthesis section's point sets (test shapes, each PSN's "
+                   "seed sets as <psn>_<j>, with <psn>_<j>_ok marking the ranks that grew) "
+                   "to this file")
     p.add_argument("--initial-part", choices=INITIAL_PARTS, default="first",
                    help="which part of each test shape a suggestion round starts from: the "
                    "first label's (default: seat, body) or any of its parts, drawn per round")
@@ -1215,6 +1242,11 @@ def main(argv: list[str]) -> int:
     args = parse(argv)
     if args.synthesis_retries < 0:
         print(f"evaluate: --synthesis-retries must be >= 0, got {args.synthesis_retries}",
+              file=sys.stderr)
+        return 2
+    if not 1 <= args.synthesis_choose <= pipeline.MAX_N:
+        print(f"evaluate: --synthesis-choose must be 1..{pipeline.MAX_N}, got "
+              f"{args.synthesis_choose}",
               file=sys.stderr)
         return 2
     if args.merge_into and (args.synthesis_seeds < 2 or not Path(args.merge_into).is_file()):

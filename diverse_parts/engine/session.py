@@ -117,6 +117,11 @@ class SynthesizedShape:
         return bool(self.faults())
 
 
+def round_seed(seed: int, iteration: int, leaf: int) -> int:
+    """The seed of ``synthesize``'s round ``iteration`` on its ``leaf``-th shape so far."""
+    return int(np.random.SeedSequence([seed, iteration, leaf]).generate_state(1)[0])
+
+
 class Session:
     """Loads one category's weights once; every call is deterministic for its seed."""
 
@@ -278,8 +283,8 @@ class Session:
 
     def synthesize(self, iterations: int = 3, branching: int = 1, seed: int = 0,
                    model: str = "cimle", start_label: str | None = None,
-                   resolution: int = 64, retries: int = 2, start: Suggestion | None = None
-                   ) -> list[SynthesizedShape]:
+                   resolution: int = 64, retries: int = 2, start: Suggestion | None = None,
+                   choose_from: int = 1) -> list[SynthesizedShape]:
         """The paper's iterative loop with automated selection: one initial part, then
         ``iterations`` rounds; each shape so far grows into ``branching`` shapes per round
         (suggestions drawn farthest-point, so branches differ).
@@ -304,9 +309,17 @@ class Session:
         round nor other picks in the rounds from that part mend them.
 
         ``start``: grow from this part (in the shape frame, e.g. a real part at its true
-        placement) instead of one drawn from the latent prior; every regrowth keeps it."""
+        placement) instead of one drawn from the latent prior; every regrowth keeps it.
+
+        ``choose_from``: each round shows this many suggestions, as the sidebar does, and the
+        automated selection keeps ``branching`` of them at random (the paper's randomized
+        choice). 1, the default, keeps the round's first pick, an ordinary sample of the PSN;
+        more keeps one of a farthest-point spread."""
         if iterations < 0 or branching < 1:
             raise AssemblyError("iterations must be >= 0 and branching >= 1")
+        if not isinstance(choose_from, int) or not 1 <= choose_from <= pipeline.MAX_N:
+            raise AssemblyError(f"choose_from must be an integer from 1 to {pipeline.MAX_N}, "
+                                f"got {choose_from!r}")
         if retries < 0:
             raise AssemblyError("retries must be >= 0")
         first, first_error = None, None
@@ -314,7 +327,8 @@ class Session:
             try:
                 # Once a whole shape is all a regrowth can add, it stops at its first fault.
                 got = self._grow(iterations, branching, seed, model, start_label, resolution,
-                                 attempt, give_up=first is not None, start=start)
+                                 attempt, give_up=first is not None, start=start,
+                                 choose_from=choose_from)
             except AssemblyError as exc:  # a growth that fails loses nothing: try the next
                 first_error = first_error or exc
                 continue
@@ -329,7 +343,8 @@ class Session:
 
     def _grow(self, iterations: int, branching: int, seed: int, model: str,
               start_label: str | None, resolution: int, attempt: int, give_up: bool = False,
-              start: Suggestion | None = None) -> list[SynthesizedShape] | None:
+              start: Suggestion | None = None, choose_from: int = 1
+              ) -> list[SynthesizedShape] | None:
         """``synthesize``'s growth; ``attempt`` > 0 grows from a seed derived from ``seed``
         (attempt 0 is the seed itself, so shapes that grow whole do not change). ``give_up``:
         None as soon as an added part is off the rest or like no real part."""
@@ -347,7 +362,7 @@ class Session:
             grown = []
             for k, leaf in enumerate(leaves):
                 present = {p.label for p in leaf.parts}
-                step_seed = int(np.random.SeedSequence([seed, it, k]).generate_state(1)[0])
+                step_seed = round_seed(seed, it, k)
                 label = None
                 if plan is not None:
                     label = label_plan.missing(plan, present)
@@ -356,15 +371,19 @@ class Session:
                         continue
                 asm = Assembly([p.as_part() for p in leaf.parts], frame)
                 try:
-                    rnd = pipeline.suggest_round(self.models, asm, branching, model, step_seed,
-                                                 label=label, resolution=resolution,
-                                                 filters=self.filters)
+                    rnd = pipeline.suggest_round(self.models, asm, max(branching, choose_from),
+                                                 model, step_seed, label=label,
+                                                 resolution=resolution, filters=self.filters)
                 except pipeline.NoPartError:  # no candidate offered a planned label
                     grown.append(leaf)
                     continue
                 # A part whose label the shape already has (a second set of legs) means no
                 # candidate offered what it lacks: the shape is complete (3-part chairs exist).
                 new = [sug for sug in rnd.suggestions if sug.label not in present]
+                if len(new) > branching:  # the automated user's choice among those shown
+                    keep = np.random.default_rng([step_seed, 3]).choice(len(new), branching,
+                                                                         replace=False)
+                    new = [new[i] for i in sorted(keep)]
                 if not new:
                     grown.append(leaf)
                 for b, sug in enumerate(new):
