@@ -1046,12 +1046,15 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
     # --save-shapes: every point set scored, for looking at shapes one by one afterwards
     saved = {"test": ctx.test, "test_shapes": np.asarray(st.shapes),
              "training_set_shapes": np.asarray(train_pick)}
+
+    def save(name: str, sets: list[Synthesized | None], points: np.ndarray) -> None:
+        saved[name], saved[f"{name}_ok"] = points, np.array([x is not None for x in sets])
+
     for psn in st.psns:
         first, *more = jobs[psn]
         sets = first.result()
-        saved[f"{psn}_0"] = stack_synthesized(sets)[0]
-        saved[f"{psn}_0_ok"] = np.array([x is not None for x in sets])
         gen, failed = stack_synthesized(sets)
+        save(f"{psn}_0", sets, gen)
         st.worker_time(f"synthesis_{psn}", first)
         t0 = time.perf_counter()
         psn_rows[psn] = {**score_synthesis(gen, ctx), "failed": failed,
@@ -1062,8 +1065,7 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
             for j, job in enumerate(more, 1):
                 got = job.result()
                 pool.append(stack_synthesized(got)[0])
-                saved[f"{psn}_{j}"] = pool[-1]
-                saved[f"{psn}_{j}_ok"] = np.array([x is not None for x in got])
+                save(f"{psn}_{j}", got, pool[-1])
                 runs.append(score_synthesis(pool[-1], ctx))
             st.timings[f"workers_synthesis_{psn}_seeds"] = sum(j.seconds for j in more)
             psn_rows[psn]["seeds"] = seed_spread(runs)
