@@ -191,6 +191,30 @@ def _mean_sd_cells(spread: dict, formats) -> list[str]:
     return [f"{spread[key]['mean']:{fmt}} +- {spread[key]['sd']:{fmt}}" for key, fmt in formats]
 
 
+def part_types_lines(syn: dict, note: str) -> list[str]:
+    """The part-types table (``weights_tools.part_types``): none for JSONs without it."""
+    rows = {k: v["part_types"] for k, v in syn.items() if v.get("part_types")}
+    if not rows:
+        return []
+    L = ["", "Part types (procedural data only: " + note + "). Each synthesized part is typed as "
+         "the training part of its label whose PCN code is nearest its own; every seed set's "
+         "shapes are counted. Types: the synthesized shapes' share of each type, the training "
+         "shapes' in brackets. TV: the total variation distance of the two mixes (points; 0: "
+         "the same mix). Same type as the nearest test shape: how often a shape's nearest test "
+         "shape has the same type of that part, the training shapes' own rate in brackets (a "
+         "type drawn often enough but unlike the real ones lowers it).", "",
+         "| method | label | shapes | types: synthesized % (training %) | TV | "
+         "same type as the nearest test shape % |", "|---|---|---|---|---|---|"]
+    for k, labels in rows.items():
+        for lb, v in labels.items():
+            mix = ", ".join(f"{t} {v['shares'].get(t, 0.0):.0f} ({share:.0f})"
+                            for t, share in v["training_shares"].items())
+            L.append(f"| {k} | {lb} | {v['typed']} | {mix} | {v['tv_pct']:.1f} | "
+                     f"{_f(v['same_type_nearest_pct'], '.0f')} "
+                     f"({_f(v['training_same_type_nearest_pct'], '.0f')}) |")
+    return L
+
+
 def render_section(category: str, r: dict) -> str:
     rules = r.get("rules", {})
     cmd = r.get("command", "")
@@ -347,6 +371,7 @@ def render_section(category: str, r: dict) -> str:
                       f"{pooled[0]['n']} of the method's {pooled[0]['pool']} shapes over all "
                       "its seed sets, drawn as the training set's are, so the two rows compare "
                       "like for like."]
+        L += part_types_lines(syn, r.get("part_types_note", ""))
         ae = syn.get("imnet_baseline", {}).get("training")
         if ae:
             latent = ("then an IM-NET-style latent GAN (WGAN-GP; MLP generator and critic) "

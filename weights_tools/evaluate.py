@@ -59,6 +59,7 @@ from diverse_parts.engine.selection import FilterConfig
 
 from . import baselines as B
 from . import metrics as M
+from . import part_types as PT
 from .eval_report import TARGET_COV, seeds_commands, update_results
 from .dataset import load_dataset, surface_samples
 
@@ -389,6 +390,7 @@ class Synthesized(NamedTuple):
     off: list[str]          # labels of the added parts left off the rest
     attempt: int = 0        # > 0: grown again after a growth with a part off
     unlike: tuple[str, ...] = ()  # labels of the added parts like no real part (part bank)
+    codes: tuple = ()       # (label, PCN code) of every part, initial part first (part types)
 
 
 SYNTH_STARTS = ("prior", "train", "decoded")
@@ -440,7 +442,9 @@ def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
             out.append(None)
             continue
         out.append(Synthesized(shape_points([(s.verts, s.faces) for s in leaf.parts], seed=k),
-                               leaf.parts_off(), leaf.attempt, tuple(leaf.parts_unlike())))
+                               leaf.parts_off(), leaf.attempt, tuple(leaf.parts_unlike()),
+                               tuple((s.label, np.asarray(s.latent, np.float32))
+                                     for s in leaf.parts)))
     return out
 
 
@@ -528,7 +532,8 @@ REFERENCE_DRAWS = 200  # random subsets of the training shapes scored as a "perf
 
 
 def reference_draws(pool: np.ndarray, ref: np.ndarray, n: int, draws: int = REFERENCE_DRAWS,
-                    seed: int = 0, target_cov: float | None = None) -> dict:
+                    seed: int = 0, target_cov: float | None = None,
+                    d: np.ndarray | None = None) -> dict:
     """COV, MMD and JSD of ``draws`` random ``n``-subsets (without replacement) of ``pool``
     (point sets from one distribution) against ``ref``.
 
@@ -536,8 +541,9 @@ def reference_draws(pool: np.ndarray, ref: np.ndarray, n: int, draws: int = REFE
     spread is what a sampler as good as the data scores from one set of 100 shapes to the next,
     so it calibrates COV targets (COV counts distinct nearest references, so it sits well under
     100 % even for real shapes). Drawn from a method's syntheses over several seed sets, it is
-    that method's figure read the same way."""
-    d = M.chamfer_matrix(pool, ref, workers=KD_WORKERS)
+    that method's figure read the same way. ``d``: the pool-by-reference CD matrix, if
+    already computed."""
+    d = M.chamfer_matrix(pool, ref, workers=KD_WORKERS) if d is None else d
     cell = [M.occupancy_counts([x]) for x in pool]
     ref_counts = M.occupancy_counts(ref)
     rng = np.random.default_rng(seed)
@@ -569,12 +575,38 @@ def synth_context(ds, test_shapes: np.ndarray, seed: int = 0) -> SynthContext:
                         train_full=train_full)
 
 
-def score_synthesis(gen: np.ndarray, ctx: SynthContext, seed: int = 0) -> dict:
+def synthesis_typing(st: RunState, ctx: SynthContext, d_train: np.ndarray | None = None):
+    """Part types for the synthesis section (``part_types``), or None where the data has none
+    (the reason goes into the result's ``part_types_note``). ``d_train``: the training shapes'
+    CD matrix to the test shapes, if already computed."""
+    t0 = time.perf_counter()
+    shape_types, note = PT.dataset_types(st.ds)
+    st.result["part_types_note"] = note
+    if shape_types is None:
+        log(f"part types: none ({note})")
+        return None
+    if d_train is None:  # each training shape's nearest test shape: full-point row minima
+        proxy = M.chamfer_matrix(M.subsample_sets(ctx.train_full, NOVELTY_POINTS),
+                                 M.subsample_sets(ctx.test, NOVELTY_POINTS), workers=KD_WORKERS)
+        d_train = M.chamfer_matrix_for_minima(ctx.train_full, ctx.test, proxy,
+                                              workers=KD_WORKERS)
+    typing = PT.synthesis_typing(st.session.models, st.ds, st.shapes, d_train.argmin(1),
+                                 shape_types)
+    st.lap("synthesis_part_types", t0)
+    return typing
+
+
+def score_synthesis(gen: np.ndarray, ctx: SynthContext, seed: int = 0,
+                    nearest: list | None = None) -> dict:
+    """The table's figures of ``gen``; ``nearest``, if given, is extended by each shape's
+    nearest test shape (its index in ``ctx.test``)."""
     if len(gen) < 2:
         return {"shapes": int(len(gen))}
     m, mats = M.set_metrics(gen, ctx.test, d_rr_nna=ctx.nna_ref, seed=seed,
                             workers=KD_WORKERS)
     ctx.nna_ref = mats["nna_ref_ref"]
+    if nearest is not None:
+        nearest.extend(int(i) for i in mats["gen_ref"].argmin(1))
     gen_s = M.subsample_sets(gen, NOVELTY_POINTS, seed)
     nov = M.novelty(novelty_matrix(gen_s, ctx.train, density(gen), ctx.train_desc),
                     ctx.copy_threshold)
@@ -1030,10 +1062,12 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
     train_pick = rng.choice(ds.train_shapes, min(n, len(ds.train_shapes)), replace=False)
     syn["training_set"] = score_synthesis(test_points(ds, train_pick), ctx)
     st.lap("synthesis_training_set", t0)
+    d_train = None  # every training shape against the test shapes, computed once for both uses
     if args.synthesis_seeds > 1:  # the seed spread's yardstick: the data's own spread
         t0 = time.perf_counter()
+        d_train = M.chamfer_matrix(ctx.train_full, ctx.test, workers=KD_WORKERS)
         syn["training_set"]["draws"] = reference_draws(
-            ctx.train_full, ctx.test, n, target_cov=TARGET_COV)
+            ctx.train_full, ctx.test, n, target_cov=TARGET_COV, d=d_train)
         st.lap("synthesis_training_set_draws", t0)
     t0 = time.perf_counter()
     ae, info, trained = st.baseline
@@ -1042,6 +1076,7 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
     syn["imnet_baseline"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
                              "training": info, "trained_in_this_run": trained}
     st.lap("synthesis_imnet_baseline", t0)
+    typing = synthesis_typing(st, ctx, d_train)
     psn_rows = {}
     # --save-shapes: every point set scored, for looking at shapes one by one afterwards
     saved = {"test": ctx.test, "test_shapes": np.asarray(st.shapes),
@@ -1057,7 +1092,9 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
         save(f"{psn}_0", sets, gen)
         st.worker_time(f"synthesis_{psn}", first)
         t0 = time.perf_counter()
-        psn_rows[psn] = {**score_synthesis(gen, ctx), "failed": failed,
+        nearest: list[int] = []  # every seed set's shapes' nearest test shapes, for the types
+        kept = [x for x in sets if x is not None]
+        psn_rows[psn] = {**score_synthesis(gen, ctx, nearest=nearest), "failed": failed,
                          "parts_off": parts_off(sets)}
         st.lap(f"synthesis_{psn}_scoring", t0)
         if more:
@@ -1066,7 +1103,8 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
                 got = job.result()
                 pool.append(stack_synthesized(got)[0])
                 save(f"{psn}_{j}", got, pool[-1])
-                runs.append(score_synthesis(pool[-1], ctx))
+                runs.append(score_synthesis(pool[-1], ctx, nearest=nearest))
+                kept += [x for x in got if x is not None]
             st.timings[f"workers_synthesis_{psn}_seeds"] = sum(j.seconds for j in more)
             psn_rows[psn]["seeds"] = seed_spread(runs)
             t0 = time.perf_counter()
@@ -1075,6 +1113,8 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
             psn_rows[psn]["seeds"]["pool_draws"] = reference_draws(
                 np.concatenate(pool), ctx.test, n, target_cov=TARGET_COV)
             st.lap(f"synthesis_{psn}_pool_draws", t0)
+        if typing is not None and len(nearest) == len(kept):
+            psn_rows[psn]["part_types"] = typing.figures([x.codes for x in kept], nearest)
     if getattr(args, "save_shapes", None):
         Path(args.save_shapes).parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(args.save_shapes, **{k: np.asarray(v, np.float32)

@@ -8,6 +8,9 @@ from . import airplane, chair, guitar
 
 _GENERATORS = {"chair": chair.generate, "airplane": airplane.generate, "guitar": guitar.generate}
 CATEGORIES: tuple[str, ...] = tuple(_GENERATORS)
+# per category: label -> the parameter naming that part's type (a chair's "leg_type")
+PART_TYPES: dict[str, dict[str, str]] = {"chair": chair.PART_TYPES, "airplane": airplane.PART_TYPES,
+                                         "guitar": guitar.PART_TYPES}
 
 
 def _plain(v):

@@ -14,6 +14,8 @@ WING_TYPES = ("straight", "swept", "delta")
 TAIL_TYPES = ("conventional", "t_tail", "v_tail")
 MIN_THICKNESS = 0.035  # of the airplane's extent (span or length): 2.2 voxels at 64^3
 ENGINE_LAYOUTS = ("under2", "under4", "rear2")
+# label -> the generator parameter that names its part's type (weights_tools.part_types)
+PART_TYPES = {"wings": "wing_type", "tail": "tail_type", "engines": "engine_layout"}
 WING_MOUNTS = {"straight": "high", "swept": "low", "delta": "mid"}
 
 

@@ -16,6 +16,8 @@ LEG_TYPES = ("round", "office", "basic", "support")
 SEAT_TYPES = ("basic", "curved")
 BACK_TYPES = ("basic", "office")
 ARM_TYPES = ("basic", "curved", "office")
+# label -> the generator parameter that names its part's type (weights_tools.part_types)
+PART_TYPES = {"seat": "seat_type", "back": "back_type", "legs": "leg_type", "arms": "arm_type"}
 
 EPS = 0.4  # overlap at joins (units), well under 1% of a chair's longest side
 

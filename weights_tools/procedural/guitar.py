@@ -14,6 +14,8 @@ from ..shapes import Part
 BODY_TYPES = ("acoustic", "double_cut", "single_cut", "bass", "v", "round")
 HEAD_TYPES = ("3+3", "inline")
 HEAD_ANGLES = ("straight", "angled")
+# label -> the generator parameter that names its part's type (weights_tools.part_types)
+PART_TYPES = {"body": "body_type", "head": "head_type"}
 
 X, Z = (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)
 

@@ -1,0 +1,145 @@
+"""Which kinds of part a sampler draws, on procedural data: shares and nearest-shape agreement.
+
+Procedural shapes carry the generator's choices (a chair's legs are round, office, basic or
+support). A synthesized part carries no such record, so it is typed as the training part whose
+PCN code is nearest its own, among the parts of its label. Two figures per label then say what
+COV alone cannot say: how often each type is drawn against the training set, and how often a
+synthesized shape's nearest test shape has the same type of that part, against the same rate of
+the training shapes themselves (a type drawn often enough but unlike the real ones lands on test
+shapes of other types). They need no seed sets of their own and are far less noisy than COV.
+
+Imported data (PQ-NET, OBJ, .blend) has no generator record: ``dataset_types`` returns None.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+
+from diverse_parts.engine import pipeline
+
+from .procedural import PART_TYPES, derive_seed, generate
+
+
+def shape_index_of(name: str) -> int:
+    """The batch index in a procedural shape's name (``chair_0042`` -> 42)."""
+    return int(name.rsplit("_", 1)[1])
+
+
+def dataset_types(ds) -> tuple[dict[int, dict[str, str]] | None, str]:
+    """Each shape's part types ({label: type}, for the labels it has), regenerated from the
+    dataset's generator seed, and a sentence; (None, why not) where the data has no types.
+
+    The regenerated shape's labels must be the stored shape's, for every shape: a dataset made
+    with another seed or another generator version is refused rather than typed wrongly."""
+    category, meta = ds.meta.get("category"), ds.meta
+    keys = PART_TYPES.get(category)
+    if meta.get("source") != "procedural" or not keys:
+        return None, f"the dataset's shapes ({meta.get('source')}) carry no part types"
+    out: dict[int, dict[str, str]] = {}
+    for sh in range(len(ds)):
+        shape = generate(category, derive_seed(int(meta["seed"]), shape_index_of(ds.names[sh])))
+        stored = sorted(ds.label_name(p) for p in ds.parts_of_shape(sh))
+        if sorted(p.label for p in shape.parts) != stored:
+            return None, (f"shape {ds.names[sh]} is not the generator's (seed {meta['seed']}): "
+                          "its labels differ, so its types are unknown")
+        out[sh] = {lb: str(shape.params[k]) for lb, k in keys.items() if lb in stored}
+    return out, f"the generator's {', '.join(keys.values())}"
+
+
+@dataclass
+class TypeIndex:
+    """Training parts' codes and types, per typed label: a code is typed as its nearest."""
+    codes: dict[str, np.ndarray]
+    types: dict[str, list[str]]
+    shape_types: dict[int, dict[str, str]]
+
+    def type_of(self, label: str, latent: np.ndarray) -> str | None:
+        if label not in self.codes:
+            return None
+        d = np.linalg.norm(self.codes[label] - np.asarray(latent, np.float32)[None], axis=1)
+        return self.types[label][int(d.argmin())]
+
+    def types_of(self, parts: Iterable[tuple[str, np.ndarray]]) -> dict[str, str]:
+        """{label: type} of one shape's (label, code) parts; untyped labels left out."""
+        return {lb: t for lb, z in parts if (t := self.type_of(lb, z)) is not None}
+
+
+@torch.no_grad()
+def type_index(models, ds, shape_types: dict[int, dict[str, str]], batch: int = 64
+               ) -> TypeIndex:
+    """Encode every training part of a typed label with the bundle's PCN encoder."""
+    labels = sorted({lb for t in shape_types.values() for lb in t})
+    codes, types = {}, {}
+    for lb in labels:
+        idx = np.array([p for sh in ds.train_shapes for p in ds.parts_of_shape(int(sh))
+                        if ds.label_name(p) == lb])
+        if not len(idx):
+            continue
+        codes[lb] = torch.cat([pipeline.encode(models, ds.part_grids(idx[j:j + batch]))
+                               for j in range(0, len(idx), batch)]).numpy()
+        types[lb] = [shape_types[int(ds.shape_index[p])][lb] for p in idx]
+    return TypeIndex(codes, types, shape_types)
+
+
+def _shares(types: Sequence[str]) -> dict[str, float]:
+    c = Counter(types)
+    return {t: 100 * c[t] / len(types) for t in sorted(c)} if types else {}
+
+
+def _same_type_pct(shapes: Sequence[dict[str, str]], nearest: Sequence[dict[str, str]],
+                   label: str) -> tuple[float | None, int]:
+    pairs = [(a[label], b[label]) for a, b in zip(shapes, nearest) if label in a and label in b]
+    return (100 * float(np.mean([a == b for a, b in pairs])) if pairs else None), len(pairs)
+
+
+def type_figures(synth: Sequence[dict[str, str]], synth_nearest: Sequence[dict[str, str]],
+                 train: Sequence[dict[str, str]], train_nearest: Sequence[dict[str, str]]
+                 ) -> dict:
+    """Per label: type shares (%) of the synthesized shapes and of the training shapes, their
+    total variation distance (half the L1 distance of the shares, in points: 0 same mix,
+    100 disjoint), and the share of shapes whose nearest test shape has the same type of that
+    part, for both. ``*_nearest[i]`` is the types of shape i's nearest test shape."""
+    out = {}
+    for lb in sorted({lb for t in train for lb in t}):
+        s = _shares([t[lb] for t in synth if lb in t])
+        r = _shares([t[lb] for t in train if lb in t])
+        same, n_same = _same_type_pct(synth, synth_nearest, lb)
+        same_r, _ = _same_type_pct(train, train_nearest, lb)
+        out[lb] = {"shares": s, "training_shares": r, "typed": sum(lb in t for t in synth),
+                   "tv_pct": 0.5 * sum(abs(s.get(k, 0.0) - r.get(k, 0.0)) for k in {*s, *r}),
+                   "same_type_nearest_pct": same, "training_same_type_nearest_pct": same_r,
+                   "pairs": n_same}
+    return out
+
+
+@dataclass
+class SynthesisTyping:
+    """What typing the evaluation's syntheses needs: the index, and the types of the test
+    shapes and of the training shapes with their nearest test shapes' types."""
+    index: TypeIndex
+    test_types: list[dict[str, str]]           # per test shape scored against
+    train_types: list[dict[str, str]]          # per training shape
+    train_nearest_types: list[dict[str, str]]  # the nearest test shape's, per training shape
+
+    def figures(self, codes: Sequence[Sequence[tuple[str, np.ndarray]]],
+                nearest: Sequence[int]) -> dict:
+        """``type_figures`` of synthesized shapes given by their parts' (label, code) and the
+        index of each one's nearest test shape."""
+        if len(codes) != len(nearest):
+            raise ValueError(f"{len(codes)} shapes but {len(nearest)} nearest test shapes")
+        return type_figures([self.index.types_of(c) for c in codes],
+                            [self.test_types[int(i)] for i in nearest],
+                            self.train_types, self.train_nearest_types)
+
+
+def synthesis_typing(models, ds, test_shapes: Sequence[int], train_nearest: Sequence[int],
+                     shape_types: dict[int, dict[str, str]]) -> SynthesisTyping:
+    """``train_nearest[i]``: index (into ``test_shapes``) of training shape i's nearest."""
+    test_types = [shape_types[int(s)] for s in test_shapes]
+    train_types = [shape_types[int(s)] for s in ds.train_shapes]
+    return SynthesisTyping(type_index(models, ds, shape_types), test_types, train_types,
+                           [test_types[int(i)] for i in train_nearest])
