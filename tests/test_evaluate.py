@@ -471,6 +471,10 @@ def test_cli_on_three_shapes(tmp_path):
         assert sum(v["shares"].values()) == pytest.approx(100.0) and 0 <= v["tv_pct"] <= 100
     assert r1["details"]["part_types_note"].startswith("the generator's seat_type")
     assert f"| cimle | legs | {n_ok} |" in R.render_section("chair", r1["details"])
+    # each type's part box: the training shapes' from the dataset's meshes, in (0, 1]
+    for v in pt.values():
+        assert set(v["training_box"]) == set(v["training_shares"]) and set(v["box"]) <= set(v["shares"])
+        assert all(0 < x <= 1 + 1e-6 for b in (*v["box"].values(), *v["training_box"].values()) for x in b)
     # each round showed 2 suggestions and kept one at random, in the workers as here
     assert "--synthesis-choose 2" in r1["details"]["command"]
     small = load_dataset(data)

@@ -85,3 +85,19 @@ def test_type_figures_on_hand_made_types():
     same = PT.type_figures(train, train_nn, train, train_nn)["legs"]
     assert same["tv_pct"] == 0.0  # the training set against itself
     assert same["same_type_nearest_pct"] == same["training_same_type_nearest_pct"]
+
+
+def test_box_shares_are_each_parts_sides_in_the_whole_shapes_box():
+    boxes = PT.mesh_boxes([("seat", np.array([[0, 0, 4], [4, 2, 5]], float)),
+                           ("legs", np.array([[1, 0, 0], [3, 2, 4]], float))])
+    s = PT.box_shares(boxes)
+    assert np.allclose(s["seat"], [1.0, 1.0, 0.2]) and np.allclose(s["legs"], [0.5, 1.0, 0.8])
+    train = [{"legs": "office"}, {"legs": "office"}, {"legs": "basic"}]
+    tb = [{"legs": np.array([1.0, 1.0, 0.5])}, {"legs": np.array([0.8, 0.6, 0.5])},
+          {"legs": np.array([0.9, 0.9, 0.4])}]
+    synth, sb = [{"legs": "office"}], [{"legs": np.array([0.5, 0.5, 0.5])}]
+    f = PT.type_figures(synth, train[:1], train, train, sb, tb)["legs"]
+    assert f["training_box"] == {"basic": pytest.approx([0.9, 0.9, 0.4]),
+                                 "office": pytest.approx([0.9, 0.8, 0.5])}
+    assert f["box"] == {"office": pytest.approx([0.5, 0.5, 0.5])}  # no basic legs drawn
+    assert "box" not in PT.type_figures(synth, train[:1], train, train)["legs"]

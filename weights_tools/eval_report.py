@@ -196,22 +196,35 @@ def part_types_lines(syn: dict, note: str) -> list[str]:
     rows = {k: v["part_types"] for k, v in syn.items() if v.get("part_types")}
     if not rows:
         return []
+    boxes = any("training_box" in lv for labels in rows.values() for lv in labels.values())
     L = ["", "Part types (procedural data only: " + note + "). Each synthesized part is typed as "
          "the training part of its label whose PCN code is nearest its own; every seed set's "
          "shapes are counted. Types: the synthesized shapes' share of each type, the training "
          "shapes' in brackets. TV: the total variation distance of the two mixes (points; 0: "
          "the same mix). Same type as the nearest test shape: how often a shape's nearest test "
          "shape has the same type of that part, the training shapes' own rate in brackets (a "
-         "type drawn often enough but unlike the real ones lowers it).", "",
+         "type drawn often enough but unlike the real ones lowers it)."
+         + (" Part box: each type's parts' box sides, x / y / z, as shares of the whole "
+            "shape's box (mean; the training shapes' in brackets)." if boxes else ""), "",
          "| method | label | shapes | types: synthesized % (training %) | TV | "
-         "same type as the nearest test shape % |", "|---|---|---|---|---|---|"]
+         "same type as the nearest test shape % |" + (" part box by type |" if boxes else ""),
+         "|---|---|---|---|---|---|" + ("---|" if boxes else "")]
+
+    def box(b) -> str:
+        return "/".join(f"{x:.2f}" for x in b) if b else "-"
+
     for k, labels in rows.items():
         for lb, v in labels.items():
             mix = ", ".join(f"{t} {v['shares'].get(t, 0.0):.0f} ({share:.0f})"
                             for t, share in v["training_shares"].items())
-            L.append(f"| {k} | {lb} | {v['typed']} | {mix} | {v['tv_pct']:.1f} | "
-                     f"{_f(v['same_type_nearest_pct'], '.0f')} "
-                     f"({_f(v['training_same_type_nearest_pct'], '.0f')}) |")
+            row = (f"| {k} | {lb} | {v['typed']} | {mix} | {v['tv_pct']:.1f} | "
+                   f"{_f(v['same_type_nearest_pct'], '.0f')} "
+                   f"({_f(v['training_same_type_nearest_pct'], '.0f')}) |")
+            if boxes:
+                row += " " + ", ".join(
+                    f"{t} {box(v.get('box', {}).get(t))} ({box(b)})"
+                    for t, b in v.get("training_box", {}).items()) + " |"
+            L.append(row)
     return L
 
 

@@ -391,6 +391,7 @@ class Synthesized(NamedTuple):
     attempt: int = 0        # > 0: grown again after a growth with a part off
     unlike: tuple[str, ...] = ()  # labels of the added parts like no real part (part bank)
     codes: tuple = ()       # (label, PCN code) of every part, initial part first (part types)
+    boxes: tuple = ()       # (label, lower, upper corner) of every part, in the same order
 
 
 SYNTH_STARTS = ("prior", "train", "decoded")
@@ -444,7 +445,8 @@ def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
         out.append(Synthesized(shape_points([(s.verts, s.faces) for s in leaf.parts], seed=k),
                                leaf.parts_off(), leaf.attempt, tuple(leaf.parts_unlike()),
                                tuple((s.label, np.asarray(s.latent, np.float32))
-                                     for s in leaf.parts)))
+                                     for s in leaf.parts),
+                               PT.mesh_boxes((s.label, s.verts) for s in leaf.parts)))
     return out
 
 
@@ -1114,7 +1116,8 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
                 np.concatenate(pool), ctx.test, n, target_cov=TARGET_COV)
             st.lap(f"synthesis_{psn}_pool_draws", t0)
         if typing is not None and len(nearest) == len(kept):
-            psn_rows[psn]["part_types"] = typing.figures([x.codes for x in kept], nearest)
+            psn_rows[psn]["part_types"] = typing.figures([x.codes for x in kept],
+                                                         [x.boxes for x in kept], nearest)
     if getattr(args, "save_shapes", None):
         Path(args.save_shapes).parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(args.save_shapes, **{k: np.asarray(v, np.float32)

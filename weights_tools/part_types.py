@@ -7,6 +7,8 @@ COV alone cannot say: how often each type is drawn against the training set, and
 synthesized shape's nearest test shape has the same type of that part, against the same rate of
 the training shapes themselves (a type drawn often enough but unlike the real ones lands on test
 shapes of other types). They need no seed sets of their own and are far less noisy than COV.
+Each type's parts are also measured: their box's sides as shares of the shape's box (a chair's
+star base drawn half as wide as the seat lands on the few test chairs with narrow bases).
 
 Imported data (PQ-NET, OBJ, .blend) has no generator record: ``dataset_types`` returns None.
 """
@@ -96,13 +98,39 @@ def _same_type_pct(shapes: Sequence[dict[str, str]], nearest: Sequence[dict[str,
     return (100 * float(np.mean([a == b for a, b in pairs])) if pairs else None), len(pairs)
 
 
+Box = tuple[str, np.ndarray, np.ndarray]  # (label, lower corner, upper corner) of one part
+
+
+def box_shares(boxes: Sequence[Box]) -> dict[str, np.ndarray]:
+    """{label: the part's box sides (x, y, z) as shares of the whole shape's box}."""
+    lo = np.min([b[1] for b in boxes], 0)
+    size = np.maximum(np.max([b[2] for b in boxes], 0) - lo, 1e-12)
+    return {lb: (np.asarray(hi) - np.asarray(a)) / size for lb, a, hi in boxes}
+
+
+def mesh_boxes(parts: Iterable[tuple[str, np.ndarray]]) -> tuple[Box, ...]:
+    """Boxes of (label, verts) parts."""
+    return tuple((lb, np.asarray(v).min(0), np.asarray(v).max(0)) for lb, v in parts)
+
+
+def _mean_shares(types: Sequence[dict[str, str]], shares: Sequence[dict[str, np.ndarray]],
+                 label: str) -> dict[str, list[float]]:
+    by: dict[str, list[np.ndarray]] = {}
+    for t, s in zip(types, shares):
+        if label in t and label in s:
+            by.setdefault(t[label], []).append(s[label])
+    return {k: np.mean(v, 0).tolist() for k, v in sorted(by.items())}
+
+
 def type_figures(synth: Sequence[dict[str, str]], synth_nearest: Sequence[dict[str, str]],
-                 train: Sequence[dict[str, str]], train_nearest: Sequence[dict[str, str]]
-                 ) -> dict:
+                 train: Sequence[dict[str, str]], train_nearest: Sequence[dict[str, str]],
+                 synth_boxes: Sequence[dict[str, np.ndarray]] = (),
+                 train_boxes: Sequence[dict[str, np.ndarray]] = ()) -> dict:
     """Per label: type shares (%) of the synthesized shapes and of the training shapes, their
     total variation distance (half the L1 distance of the shares, in points: 0 same mix,
     100 disjoint), and the share of shapes whose nearest test shape has the same type of that
-    part, for both. ``*_nearest[i]`` is the types of shape i's nearest test shape."""
+    part, for both. ``*_nearest[i]`` is the types of shape i's nearest test shape.
+    ``*_boxes[i]``: shape i's ``box_shares``; given, each type's mean box sides are added."""
     out = {}
     for lb in sorted({lb for t in train for lb in t}):
         s = _shares([t[lb] for t in synth if lb in t])
@@ -113,6 +141,9 @@ def type_figures(synth: Sequence[dict[str, str]], synth_nearest: Sequence[dict[s
                    "tv_pct": 0.5 * sum(abs(s.get(k, 0.0) - r.get(k, 0.0)) for k in {*s, *r}),
                    "same_type_nearest_pct": same, "training_same_type_nearest_pct": same_r,
                    "pairs": n_same}
+        if len(synth_boxes) and len(train_boxes):
+            out[lb]["box"] = _mean_shares(synth, synth_boxes, lb)
+            out[lb]["training_box"] = _mean_shares(train, train_boxes, lb)
     return out
 
 
@@ -124,16 +155,19 @@ class SynthesisTyping:
     test_types: list[dict[str, str]]           # per test shape scored against
     train_types: list[dict[str, str]]          # per training shape
     train_nearest_types: list[dict[str, str]]  # the nearest test shape's, per training shape
+    train_boxes: list[dict[str, np.ndarray]]   # box_shares, per training shape
 
     def figures(self, codes: Sequence[Sequence[tuple[str, np.ndarray]]],
-                nearest: Sequence[int]) -> dict:
-        """``type_figures`` of synthesized shapes given by their parts' (label, code) and the
-        index of each one's nearest test shape."""
-        if len(codes) != len(nearest):
-            raise ValueError(f"{len(codes)} shapes but {len(nearest)} nearest test shapes")
+                boxes: Sequence[Sequence[Box]], nearest: Sequence[int]) -> dict:
+        """``type_figures`` of synthesized shapes given by their parts' (label, code), their
+        parts' boxes and the index of each one's nearest test shape."""
+        if not len(codes) == len(boxes) == len(nearest):
+            raise ValueError(f"{len(codes)} shapes, {len(boxes)} with boxes, but "
+                             f"{len(nearest)} nearest test shapes")
         return type_figures([self.index.types_of(c) for c in codes],
                             [self.test_types[int(i)] for i in nearest],
-                            self.train_types, self.train_nearest_types)
+                            self.train_types, self.train_nearest_types,
+                            [box_shares(b) for b in boxes], self.train_boxes)
 
 
 def synthesis_typing(models, ds, test_shapes: Sequence[int], train_nearest: Sequence[int],
@@ -141,5 +175,8 @@ def synthesis_typing(models, ds, test_shapes: Sequence[int], train_nearest: Sequ
     """``train_nearest[i]``: index (into ``test_shapes``) of training shape i's nearest."""
     test_types = [shape_types[int(s)] for s in test_shapes]
     train_types = [shape_types[int(s)] for s in ds.train_shapes]
+    train_boxes = [box_shares(mesh_boxes((ds.label_name(p), ds.part_mesh(p)[0])
+                                         for p in ds.parts_of_shape(int(s))))
+                   for s in ds.train_shapes]
     return SynthesisTyping(type_index(models, ds, shape_types), test_types, train_types,
-                           [test_types[int(i)] for i in train_nearest])
+                           [test_types[int(i)] for i in train_nearest], train_boxes)
