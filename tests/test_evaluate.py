@@ -470,6 +470,7 @@ def test_cli_on_three_shapes(tmp_path):
     for v in pt.values():
         assert sum(v["shares"].values()) == pytest.approx(100.0) and 0 <= v["tv_pct"] <= 100
     assert r1["details"]["part_types_note"].startswith("the generator's seat_type")
+    assert set(r1["details"]["part_types_accuracy"]) == set(pt)
     assert f"| cimle | legs | {n_ok} |" in R.render_section("chair", r1["details"])
     # each type's part box: the training shapes' from the dataset's meshes, in (0, 1]
     for v in pt.values():

@@ -68,6 +68,12 @@ def test_training_parts_are_typed_as_themselves_through_their_own_codes(chairs):
         got = [index.type_of(lb, zi) for zi in z]
         assert got == [types[int(chairs.shape_index[p])][lb] for p in idx]
     assert index.type_of("cushion", z[0]) is None  # an untyped label is left out
+    # held-out parts typed through their nearest training code: each label measured, and the
+    # training split itself typed as it was made (every part is its own nearest)
+    test_acc = PT.typing_accuracy(session.models, chairs, index, chairs.test_shapes)
+    assert set(test_acc) == set(index.codes) and all(0 <= a <= 100 for a in test_acc.values())
+    assert PT.typing_accuracy(session.models, chairs, index, chairs.train_shapes) == \
+        {lb: 100.0 for lb in index.codes}
     assert index.types_of([("legs", index.codes["legs"][0]), ("cushion", z[0])]) == \
         {"legs": index.types["legs"][0]}
 

@@ -191,7 +191,7 @@ def _mean_sd_cells(spread: dict, formats) -> list[str]:
     return [f"{spread[key]['mean']:{fmt}} +- {spread[key]['sd']:{fmt}}" for key, fmt in formats]
 
 
-def part_types_lines(syn: dict, note: str) -> list[str]:
+def part_types_lines(syn: dict, note: str, accuracy: dict | None = None) -> list[str]:
     """The part-types table (``weights_tools.part_types``): none for JSONs without it."""
     rows = {k: v["part_types"] for k, v in syn.items() if v.get("part_types")}
     if not rows:
@@ -204,6 +204,9 @@ def part_types_lines(syn: dict, note: str) -> list[str]:
          "the same mix). Same type as the nearest test shape: how often a shape's nearest test "
          "shape has the same type of that part, the training shapes' own rate in brackets (a "
          "type drawn often enough but unlike the real ones lowers it)."
+         + (" The test shapes' own parts, typed the same way, come out as the generator made "
+            "them: " + ", ".join(f"{lb} {a:.0f} %" for lb, a in accuracy.items()) + "."
+            if accuracy else "")
          + (" Part box: each type's parts' box sides, x / y / z, as shares of the whole "
             "shape's box (mean; the training shapes' in brackets)." if boxes else ""), "",
          "| method | label | shapes | types: synthesized % (training %) | TV | "
@@ -384,7 +387,7 @@ def render_section(category: str, r: dict) -> str:
                       f"{pooled[0]['n']} of the method's {pooled[0]['pool']} shapes over all "
                       "its seed sets, drawn as the training set's are, so the two rows compare "
                       "like for like."]
-        L += part_types_lines(syn, r.get("part_types_note", ""))
+        L += part_types_lines(syn, r.get("part_types_note", ""), r.get("part_types_accuracy"))
         ae = syn.get("imnet_baseline", {}).get("training")
         if ae:
             latent = ("then an IM-NET-style latent GAN (WGAN-GP; MLP generator and critic) "

@@ -594,6 +594,7 @@ def synthesis_typing(st: RunState, ctx: SynthContext, d_train: np.ndarray | None
                                               workers=KD_WORKERS)
     typing = PT.synthesis_typing(st.session.models, st.ds, st.shapes, d_train.argmin(1),
                                  shape_types)
+    st.result["part_types_accuracy"] = typing.accuracy
     st.lap("synthesis_part_types", t0)
     return typing
 

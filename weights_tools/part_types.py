@@ -87,6 +87,26 @@ def type_index(models, ds, shape_types: dict[int, dict[str, str]], batch: int = 
     return TypeIndex(codes, types, shape_types)
 
 
+@torch.no_grad()
+def typing_accuracy(models, ds, index: TypeIndex, shapes: Sequence[int], batch: int = 64
+                    ) -> dict[str, float]:
+    """Per label, the share (%) of ``shapes``' own parts (held out: the test split) that the
+    index types as the generator made them: how far its figures can be trusted (a chair's
+    support legs are basic legs with thin bars, so some are typed basic)."""
+    out = {}
+    for lb in index.codes:
+        idx = np.array([p for sh in shapes for p in ds.parts_of_shape(int(sh))
+                        if ds.label_name(p) == lb])
+        if not len(idx):
+            continue
+        z = torch.cat([pipeline.encode(models, ds.part_grids(idx[j:j + batch]))
+                       for j in range(0, len(idx), batch)]).numpy()
+        right = [index.type_of(lb, zi) == index.shape_types[int(ds.shape_index[p])][lb]
+                 for zi, p in zip(z, idx)]
+        out[lb] = 100 * float(np.mean(right))
+    return out
+
+
 def _shares(types: Sequence[str]) -> dict[str, float]:
     c = Counter(types)
     return {t: 100 * c[t] / len(types) for t in sorted(c)} if types else {}
@@ -156,6 +176,7 @@ class SynthesisTyping:
     train_types: list[dict[str, str]]          # per training shape
     train_nearest_types: list[dict[str, str]]  # the nearest test shape's, per training shape
     train_boxes: list[dict[str, np.ndarray]]   # box_shares, per training shape
+    accuracy: dict[str, float]                 # typing_accuracy on the test shapes' parts
 
     def figures(self, codes: Sequence[Sequence[tuple[str, np.ndarray]]],
                 boxes: Sequence[Sequence[Box]], nearest: Sequence[int]) -> dict:
@@ -178,5 +199,7 @@ def synthesis_typing(models, ds, test_shapes: Sequence[int], train_nearest: Sequ
     train_boxes = [box_shares(mesh_boxes((ds.label_name(p), ds.part_mesh(p)[0])
                                          for p in ds.parts_of_shape(int(s))))
                    for s in ds.train_shapes]
-    return SynthesisTyping(type_index(models, ds, shape_types), test_types, train_types,
-                           [test_types[int(i)] for i in train_nearest], train_boxes)
+    index = type_index(models, ds, shape_types)
+    return SynthesisTyping(index, test_types, train_types,
+                           [test_types[int(i)] for i in train_nearest], train_boxes,
+                           typing_accuracy(models, ds, index, test_shapes))
