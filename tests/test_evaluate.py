@@ -457,14 +457,16 @@ def test_cli_on_three_shapes(tmp_path):
                                              E.SURFACE_POINTS, 3)
     d = M.chamfer_matrix(saved["cimle_0"], saved["test"])
     assert 100 * M.coverage(d) == pytest.approx(r1["synthesis"]["cimle"]["cov"])
-    # part types: every seed set's shapes typed; the training mix is the generator's own
+    # part types: every seed set's shapes typed; the training mix typed the same way
     from weights_tools import part_types as PT
 
     types, _ = PT.dataset_types(load_dataset(data))
     pt = r1["details"]["synthesis"]["cimle"]["part_types"]
     n_ok = int(saved["cimle_0_ok"].sum() + saved["cimle_1_ok"].sum())
     assert pt["legs"]["typed"] == pt["legs"]["pairs"] == n_ok  # every chair has legs
-    train_legs = [types[int(s)]["legs"] for s in load_dataset(data).train_shapes]
+    index = PT.type_index(E.open_session("chair", bundle).models, load_dataset(data), types)
+    left = index.left_out_types()  # the reference is typed as the syntheses are
+    train_legs = [left[int(s)]["legs"] for s in load_dataset(data).train_shapes]
     assert pt["legs"]["training_shares"] == {
         t: pytest.approx(100 * train_legs.count(t) / len(train_legs)) for t in set(train_legs)}
     for v in pt.values():

@@ -74,6 +74,14 @@ def test_training_parts_are_typed_as_themselves_through_their_own_codes(chairs):
     assert set(test_acc) == set(index.codes) and all(0 <= a <= 100 for a in test_acc.values())
     assert PT.typing_accuracy(session.models, chairs, index, chairs.train_shapes) == \
         {lb: 100.0 for lb in index.codes}
+    # left out, each training part is typed as its nearest other one, a part of its label
+    left = index.left_out_types()
+    assert set(left) == train and all(set(left[sh]) == set(types[sh]) for sh in train)
+    for lb, codes in index.codes.items():
+        for j, sh in enumerate(index.owners[lb]):
+            d = np.linalg.norm(codes - codes[j], axis=1)
+            d[j] = np.inf
+            assert left[sh][lb] == index.types[lb][int(d.argmin())]
     assert index.types_of([("legs", index.codes["legs"][0]), ("cushion", z[0])]) == \
         {"legs": index.types["legs"][0]}
 

@@ -199,8 +199,10 @@ def part_types_lines(syn: dict, note: str, accuracy: dict | None = None) -> list
     boxes = any("training_box" in lv for labels in rows.values() for lv in labels.values())
     L = ["", "Part types (procedural data only: " + note + "). Each synthesized part is typed as "
          "the training part of its label whose PCN code is nearest its own; every seed set's "
-         "shapes are counted. Types: the synthesized shapes' share of each type, the training "
-         "shapes' in brackets. TV: the total variation distance of the two mixes (points; 0: "
+         "shapes are counted. The training shapes, the reference in brackets, are typed the "
+         "same way, each part as its nearest other training part (so both carry the same "
+         "typing errors; the test shapes keep the generator's types). Types: the synthesized "
+         "shapes' share of each type, the training shapes' in brackets. TV: the total variation distance of the two mixes (points; 0: "
          "the same mix). Same type as the nearest test shape: how often a shape's nearest test "
          "shape has the same type of that part, the training shapes' own rate in brackets (a "
          "type drawn often enough but unlike the real ones lowers it)."

@@ -58,6 +58,19 @@ class TypeIndex:
     codes: dict[str, np.ndarray]
     types: dict[str, list[str]]
     shape_types: dict[int, dict[str, str]]
+    owners: dict[str, list[int]]  # the training shape each code's part belongs to
+
+    def left_out_types(self) -> dict[int, dict[str, str]]:
+        """Each training shape's parts typed as their nearest *other* training part: the
+        reference typed with the same errors as a new part, so that its shares compare like for
+        like with a sampler's (typed as made, a training part is always its own nearest)."""
+        out: dict[int, dict[str, str]] = {}
+        for lb, c in self.codes.items():
+            d = np.linalg.norm(c[:, None] - c[None], axis=2)
+            np.fill_diagonal(d, np.inf)
+            for sh, j in zip(self.owners[lb], d.argmin(1)):
+                out.setdefault(sh, {})[lb] = self.types[lb][int(j)]
+        return out
 
     def type_of(self, label: str, latent: np.ndarray) -> str | None:
         if label not in self.codes:
@@ -75,7 +88,7 @@ def type_index(models, ds, shape_types: dict[int, dict[str, str]], batch: int = 
                ) -> TypeIndex:
     """Encode every training part of a typed label with the bundle's PCN encoder."""
     labels = sorted({lb for t in shape_types.values() for lb in t})
-    codes, types = {}, {}
+    codes, types, owners = {}, {}, {}
     for lb in labels:
         idx = np.array([p for sh in ds.train_shapes for p in ds.parts_of_shape(int(sh))
                         if ds.label_name(p) == lb])
@@ -83,8 +96,9 @@ def type_index(models, ds, shape_types: dict[int, dict[str, str]], batch: int = 
             continue
         codes[lb] = torch.cat([pipeline.encode(models, ds.part_grids(idx[j:j + batch]))
                                for j in range(0, len(idx), batch)]).numpy()
-        types[lb] = [shape_types[int(ds.shape_index[p])][lb] for p in idx]
-    return TypeIndex(codes, types, shape_types)
+        owners[lb] = [int(ds.shape_index[p]) for p in idx]
+        types[lb] = [shape_types[sh][lb] for sh in owners[lb]]
+    return TypeIndex(codes, types, shape_types, owners)
 
 
 @torch.no_grad()
@@ -172,8 +186,8 @@ class SynthesisTyping:
     """What typing the evaluation's syntheses needs: the index, and the types of the test
     shapes and of the training shapes with their nearest test shapes' types."""
     index: TypeIndex
-    test_types: list[dict[str, str]]           # per test shape scored against
-    train_types: list[dict[str, str]]          # per training shape
+    test_types: list[dict[str, str]]           # per test shape scored against (as made)
+    train_types: list[dict[str, str]]          # per training shape, typed left out
     train_nearest_types: list[dict[str, str]]  # the nearest test shape's, per training shape
     train_boxes: list[dict[str, np.ndarray]]   # box_shares, per training shape
     accuracy: dict[str, float]                 # typing_accuracy on the test shapes' parts
@@ -193,13 +207,16 @@ class SynthesisTyping:
 
 def synthesis_typing(models, ds, test_shapes: Sequence[int], train_nearest: Sequence[int],
                      shape_types: dict[int, dict[str, str]]) -> SynthesisTyping:
-    """``train_nearest[i]``: index (into ``test_shapes``) of training shape i's nearest."""
+    """``train_nearest[i]``: index (into ``test_shapes``) of training shape i's nearest. The
+    training shapes, the reference, are typed as the syntheses are (their parts' nearest other
+    training part); the test shapes they are compared with keep the generator's types."""
+    index = type_index(models, ds, shape_types)
     test_types = [shape_types[int(s)] for s in test_shapes]
-    train_types = [shape_types[int(s)] for s in ds.train_shapes]
+    left_out = index.left_out_types()  # typed as a sampler's parts are: see left_out_types
+    train_types = [left_out.get(int(s), {}) for s in ds.train_shapes]
     train_boxes = [box_shares(mesh_boxes((ds.label_name(p), ds.part_mesh(p)[0])
                                          for p in ds.parts_of_shape(int(s))))
                    for s in ds.train_shapes]
-    index = type_index(models, ds, shape_types)
     return SynthesisTyping(index, test_types, train_types,
                            [test_types[int(i)] for i in train_nearest], train_boxes,
                            typing_accuracy(models, ds, index, test_shapes))
