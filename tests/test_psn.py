@@ -213,6 +213,16 @@ def test_train_psn_pipeline_and_resume(tmp_path):
     assert runs[0] != runs[1]
     saved = json.loads((tmp_path / "weights" / "psn_cimle.json").read_text())["config"]
     assert saved["density_weight"] == 2.0 and saved["density_k"] == 2
+    # the same power given per label, to every label, is the same weighting: the same model
+    per_label = {**more, "cimle": dict(more["cimle"], density_k=2,
+                                       density_weight_by_label={lb: 2.0 for lb in "abcd"})}
+    torch.manual_seed(0)
+    got = train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=other, configs=per_label,
+                    overwrite=True, classifier=False)["cimle"]["min_of_k_dist"]
+    assert got == runs[1]
+    with pytest.raises(ValueError, match=r"density_weight_by_label names 'legs'"):
+        train_psn(tmp_path, ds, ["cimle"], "cpu", 0, 1.0, encode=other, overwrite=True,
+                  configs={"cimle": dict(more["cimle"], density_weight_by_label={"legs": 4})})
 
 
 def test_psn_config_flag_parses_and_refuses_bad_fields():
@@ -544,6 +554,16 @@ def test_density_weights_favour_the_parts_in_sparse_regions_of_their_label():
     assert float(w[6] / w[0]) == pytest.approx(float(far / near), rel=1e-4)
     assert float(w[6]) > 5 * float(w[:6].max()) and torch.equal(w[6], w[7])
     assert torch.allclose(density_weights(z, labels, target, 2, 0.0), torch.ones(len(target)))
+    # a power per label: the label it maps to 2 as above, the labels it leaves out alike
+    assert torch.equal(density_weights(z, labels, target, 2, {0: 2.0}), w)
+    assert torch.equal(density_weights(z, labels, target, 2, {1: 2.0}), torch.ones(len(target)))
+    from diverse_parts.engine.models.psn import PSNConfig
+
+    cfg = PSNConfig(density_weight=1.0, density_weight_by_label={"legs": 4})
+    assert cfg.density_power("legs") == 4.0 and cfg.density_power("arms") == 1.0
+    for bad in ({"legs": -1}, ["legs"], {"legs": "4"}):
+        with pytest.raises(ValueError, match="density_weight_by_label"):
+            PSNConfig(density_weight_by_label=bad)
 
 
 def test_pair_weights_decide_which_pairs_a_psn_learns_from():

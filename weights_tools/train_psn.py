@@ -180,23 +180,25 @@ def fit(model: torch.nn.Module, y: torch.Tensor, z: torch.Tensor, epochs: int, b
 
 
 def density_weights(z_parts: torch.Tensor, part_labels: np.ndarray, target_part: np.ndarray,
-                    k: int, power: float) -> torch.Tensor:
+                    k: int, power: float | dict[int, float]) -> torch.Tensor:
     """[N] weight of each pair (target part ``target_part[i]``): the distance from its target's
     code to the k-th nearest code of another target part of the same label, to ``power``,
     scaled to mean 1 over each label's pairs, so a label is learned as often as before. A label
-    with k or fewer parts weighs its pairs alike."""
+    with k or fewer parts weighs its pairs alike. ``power`` may map label indices to powers
+    (a label it leaves out, or maps to 0, weighs its pairs alike)."""
     target_part = np.asarray(target_part, dtype=np.int64)
     labels = np.asarray(part_labels)[target_part]
     w = np.ones(len(target_part))
     for lb in np.unique(labels):
         pairs = np.flatnonzero(labels == lb)
         parts, of_pair = np.unique(target_part[pairs], return_inverse=True)
-        if len(parts) <= k:
+        p = float(power.get(int(lb), 0.0)) if isinstance(power, dict) else float(power)
+        if len(parts) <= k or p == 0:
             continue
         z = z_parts[torch.as_tensor(parts)].double()
         d = torch.cdist(z, z)
         d.fill_diagonal_(float("inf"))
-        wp = torch.kthvalue(d, k, dim=1).values.numpy()[of_pair] ** power
+        wp = torch.kthvalue(d, k, dim=1).values.numpy()[of_pair] ** p
         w[pairs] = wp / wp.mean()
     return torch.as_tensor(w, dtype=torch.float32)
 
@@ -388,10 +390,11 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
     known = getattr(dataset, "meta", {}).get("labels")
     for kind, fields in (configs or {}).items():
         # a pull for a label the data lacks would never apply: refused before anything trains
-        odd = sorted(set(fields.get("bank_pull_by_label") or {}) - set(known or ()))
-        if known is not None and odd:
-            raise ValueError(f"{kind}.bank_pull_by_label names {', '.join(map(repr, odd))}, "
-                             f"not a label of this dataset ({', '.join(known)})")
+        for field_name in ("bank_pull_by_label", "density_weight_by_label"):
+            odd = sorted(set(fields.get(field_name) or {}) - set(known or ()))
+            if known is not None and odd:
+                raise ValueError(f"{kind}.{field_name} names {', '.join(map(repr, odd))}, "
+                                 f"not a label of this dataset ({', '.join(known)})")
     if encode is None:
         encode = load_encoder(run_dir, device)
     t0 = time.perf_counter()
@@ -426,9 +429,11 @@ def train_psn(run_dir: Path, dataset, kinds: list[str], device: str = "cpu", see
         # fixed step budget: fewer epochs over a larger pair set (see PSNConfig.ref_pairs)
         epochs = max(1, round(cfg.epochs * epochs_scale * min(1.0, cfg.ref_pairs / max(1, y_tr.shape[0]))))
         pair_w = None
-        if cfg.density_weight > 0:
+        powers = {i: cfg.density_power(lb) for i, lb in enumerate(known or ())}
+        if cfg.density_weight > 0 or any(powers.values()):
             pair_w = density_weights(zp, np.asarray(_get(dataset, "parts", "label")),
-                                     codes["train"].target_part, cfg.density_k, cfg.density_weight)
+                                     codes["train"].target_part, cfg.density_k,
+                                     powers if known else cfg.density_weight)
         t1 = time.perf_counter()
         fit(model, y_tr, z_tr, epochs, cfg.batch_size, cfg.lr, seed + i, ldir / f"{name}.jsonl",
             kind, cfg.weight_decay, pair_weights=pair_w)

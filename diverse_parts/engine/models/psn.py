@@ -66,6 +66,10 @@ class PSNConfig(ConfigBase):
     # chair's stretcher legs), so those are learned more often
     density_weight: float = 0.0
     density_k: int = 5
+    # label name -> its own power, in place of density_weight for that label's pairs: weighting
+    # every label at 4 fixed the chair's legs but drew basic arms for 69 % of its arms (33 %
+    # in the data), so the weighting can be kept to the label that needs it
+    density_weight_by_label: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         # refused when set (--psn-config, export --set), not when the first suggestion is drawn
@@ -79,6 +83,15 @@ class PSNConfig(ConfigBase):
         if not self.density_weight >= 0 or self.density_k < 1:
             raise ValueError("density_weight must be >= 0 and density_k >= 1, not "
                              f"{self.density_weight!r} and {self.density_k!r}")
+        if not isinstance(self.density_weight_by_label, dict) or not all(
+                isinstance(v, (int, float)) and v >= 0
+                for v in self.density_weight_by_label.values()):
+            raise ValueError("density_weight_by_label must map label names to powers >= 0, "
+                             'e.g. {"legs": 4}, not ' f"{self.density_weight_by_label!r}")
+
+    def density_power(self, label: str) -> float:
+        """The pair-weighting power of ``label``'s pairs."""
+        return float(self.density_weight_by_label.get(label, self.density_weight))
 
 
 class PSNBase(nn.Module):
