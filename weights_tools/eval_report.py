@@ -210,7 +210,8 @@ def part_types_lines(syn: dict, note: str, accuracy: dict | None = None) -> list
             "them: " + ", ".join(f"{lb} {a:.0f} %" for lb, a in accuracy.items()) + "."
             if accuracy else "")
          + (" Part box: each type's parts' box sides, x / y / z, as shares of the whole "
-            "shape's box (mean; the training shapes' in brackets)." if boxes else ""), "",
+            "shape's box (mean; the training shapes' in brackets, from their real meshes, so a gap "
+            "holds the decoder's share too)." if boxes else ""), "",
          "| method | label | shapes | types: synthesized % (training %) | TV | "
          "same type as the nearest test shape % |" + (" part box by type |" if boxes else ""),
          "|---|---|---|---|---|---|" + ("---|" if boxes else "")]
