@@ -92,7 +92,8 @@ def test_type_figures_on_hand_made_types():
     synth = [{"legs": "round"}, {"legs": "round"}, {"legs": "round"}, {}]  # one without legs
     synth_nn = [{"legs": "round"}, {"legs": "support"}, {"legs": "round"}, {"legs": "round"}]
     f = PT.type_figures(synth, synth_nn, train, train_nn)["legs"]
-    assert f["shares"] == {"round": 100.0} and f["training_shares"] == {"round": 50.0, "support": 50.0}
+    assert f["shares"] == {"round": 100.0}
+    assert f["training_shares"] == {"round": 50.0, "support": 50.0}
     assert f["tv_pct"] == pytest.approx(50.0) and f["typed"] == 3
     assert f["same_type_nearest_pct"] == pytest.approx(200 / 3) and f["pairs"] == 3
     assert f["training_same_type_nearest_pct"] == pytest.approx(75.0)

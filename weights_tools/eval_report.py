@@ -202,16 +202,16 @@ def part_types_lines(syn: dict, note: str, accuracy: dict | None = None) -> list
          "shapes are counted. The training shapes, the reference in brackets, are typed the "
          "same way, each part as its nearest other training part (so both carry the same "
          "typing errors; the test shapes keep the generator's types). Types: the synthesized "
-         "shapes' share of each type, the training shapes' in brackets. TV: the total variation distance of the two mixes (points; 0: "
-         "the same mix). Same type as the nearest test shape: how often a shape's nearest test "
-         "shape has the same type of that part, the training shapes' own rate in brackets (a "
-         "type drawn often enough but unlike the real ones lowers it)."
+         "shapes' share of each type. TV: the total variation distance of the two mixes "
+         "(points; 0: the same mix). Same type as the nearest test shape: how often a "
+         "shape's nearest test shape has the same type of that part (a type drawn often "
+         "enough but unlike the real ones lowers it)."
          + (" The test shapes' own parts, typed the same way, come out as the generator made "
             "them: " + ", ".join(f"{lb} {a:.0f} %" for lb, a in accuracy.items()) + "."
             if accuracy else "")
          + (" Part box: each type's parts' box sides, x / y / z, as shares of the whole "
-            "shape's box (mean; the training shapes' in brackets, from their real meshes, so a gap "
-            "holds the decoder's share too)." if boxes else ""), "",
+            "shape's box (mean; the training shapes' from their real meshes, so a gap holds "
+            "the decoder's share too)." if boxes else ""), "",
          "| method | label | shapes | types: synthesized % (training %) | TV | "
          "same type as the nearest test shape % |" + (" part box by type |" if boxes else ""),
          "|---|---|---|---|---|---|" + ("---|" if boxes else "")]

@@ -1116,7 +1116,7 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
             psn_rows[psn]["seeds"]["pool_draws"] = reference_draws(
                 np.concatenate(pool), ctx.test, n, target_cov=TARGET_COV)
             st.lap(f"synthesis_{psn}_pool_draws", t0)
-        if typing is not None and len(nearest) == len(kept):
+        if typing is not None and len(nearest) == len(kept):  # (a set under 2 shapes: unscored)
             psn_rows[psn]["part_types"] = typing.figures([x.codes for x in kept],
                                                          [x.boxes for x in kept], nearest)
     if getattr(args, "save_shapes", None):
