@@ -8,7 +8,7 @@ synthesized shape's nearest test shape has the same type of that part, against t
 the training shapes themselves (a type drawn often enough but unlike the real ones lands on test
 shapes of other types). They need no seed sets of their own and are far less noisy than COV.
 Each type's parts are also measured: their box's sides as shares of the shape's box (a chair's
-star base drawn half as wide as the seat lands on the few test chairs with narrow bases).
+star bases drawn two-thirds as wide as real ones: session 46 of docs/RESULTS.md).
 
 Imported data (PQ-NET, OBJ, .blend) has no generator record: ``dataset_types`` returns None.
 """
