@@ -84,37 +84,40 @@ class TypeIndex:
 
 
 @torch.no_grad()
-def type_index(models, ds, shape_types: dict[int, dict[str, str]], batch: int = 64
-               ) -> TypeIndex:
+def label_codes(models, ds, shapes: Sequence[int], label: str, batch: int = 64
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(part indices, PCN codes [n, D]) of ``shapes``' parts of ``label``, encoded in batches."""
+    idx = np.array([p for sh in shapes for p in ds.parts_of_shape(int(sh))
+                    if ds.label_name(p) == label], dtype=np.int64)
+    if not len(idx):
+        return idx, np.zeros((0, 0), np.float32)
+    return idx, torch.cat([pipeline.encode(models, ds.part_grids(idx[j:j + batch]))
+                           for j in range(0, len(idx), batch)]).numpy()
+
+
+def type_index(models, ds, shape_types: dict[int, dict[str, str]]) -> TypeIndex:
     """Encode every training part of a typed label with the bundle's PCN encoder."""
     labels = sorted({lb for t in shape_types.values() for lb in t})
     codes, types, owners = {}, {}, {}
     for lb in labels:
-        idx = np.array([p for sh in ds.train_shapes for p in ds.parts_of_shape(int(sh))
-                        if ds.label_name(p) == lb])
+        idx, z = label_codes(models, ds, ds.train_shapes, lb)
         if not len(idx):
             continue
-        codes[lb] = torch.cat([pipeline.encode(models, ds.part_grids(idx[j:j + batch]))
-                               for j in range(0, len(idx), batch)]).numpy()
+        codes[lb] = z
         owners[lb] = [int(ds.shape_index[p]) for p in idx]
         types[lb] = [shape_types[sh][lb] for sh in owners[lb]]
     return TypeIndex(codes, types, shape_types, owners)
 
 
-@torch.no_grad()
-def typing_accuracy(models, ds, index: TypeIndex, shapes: Sequence[int], batch: int = 64
-                    ) -> dict[str, float]:
+def typing_accuracy(models, ds, index: TypeIndex, shapes: Sequence[int]) -> dict[str, float]:
     """Per label, the share (%) of ``shapes``' own parts (held out: the test split) that the
     index types as the generator made them: how far its figures can be trusted (a chair's
     support legs are basic legs with thin bars, so some are typed basic)."""
     out = {}
     for lb in index.codes:
-        idx = np.array([p for sh in shapes for p in ds.parts_of_shape(int(sh))
-                        if ds.label_name(p) == lb])
+        idx, z = label_codes(models, ds, shapes, lb)
         if not len(idx):
             continue
-        z = torch.cat([pipeline.encode(models, ds.part_grids(idx[j:j + batch]))
-                       for j in range(0, len(idx), batch)]).numpy()
         right = [index.type_of(lb, zi) == index.shape_types[int(ds.shape_index[p])][lb]
                  for zi, p in zip(z, idx)]
         out[lb] = 100 * float(np.mean(right))
