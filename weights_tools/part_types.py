@@ -20,6 +20,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 import torch
+from scipy.spatial.distance import cdist
 
 from diverse_parts.engine import pipeline
 
@@ -66,7 +67,7 @@ class TypeIndex:
         like with a sampler's (typed as made, a training part is always its own nearest)."""
         out: dict[int, dict[str, str]] = {}
         for lb, c in self.codes.items():
-            d = np.linalg.norm(c[:, None] - c[None], axis=2)
+            d = cdist(c, c)  # [n, n]: no [n, n, D] broadcast, which grows with the data
             np.fill_diagonal(d, np.inf)
             for sh, j in zip(self.owners[lb], d.argmin(1)):
                 out.setdefault(sh, {})[lb] = self.types[lb][int(j)]
