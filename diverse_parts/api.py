@@ -28,6 +28,7 @@ from .blender.preferences import session_options
 from .engine.assembly import Assembly, AssemblyError, Frame
 from .engine.pipeline import MAX_N, Suggestion
 from .engine.session import CATEGORIES, CategoryError, Session, SynthesizedShape
+from .engine.spread import MAX_POOL, spread_pick_shapes
 from .engine.weights import WeightsError
 
 __all__ = ["generate_shapes", "suggest", "reroll_part", "adopt", "typical_parts",
@@ -144,14 +145,14 @@ def _parent_collection(collection: bpy.types.Collection | str | None) -> bpy.typ
 def generate_shapes(category: str, model: str = "cimle", count: int = 1,
                     iterations: int | None = None, seed: int = 0,
                     collection: bpy.types.Collection | str | None = None,
-                    resolution: int = 64, retries: int = 2, choose_from: int = 1
-                    ) -> list[bpy.types.Collection]:
+                    resolution: int = 64, retries: int = 2, choose_from: int = 1,
+                    pool: int = 1) -> list[bpy.types.Collection]:
     """Automated iterative synthesis (``Session.synthesize``): ``count`` shapes, each a new
     collection ``<category>_<k>`` (k = 0..count-1) inside ``collection`` (default: the
     scene's), with one mesh object per part named ``<collection>_<label>`` and coloured by label.
 
     ``iterations``: rounds after the initial part (default: the category's typical part count
-    minus one). Shape k depends only on (seed, k). Shapes are laid out along +X, 1.5 apart.
+    minus one). Shape k depends only on (seed, k) (with ``pool`` 1). Shapes are laid out along +X, 1.5 apart.
     ``retries``: a shape left with a part off the rest (legs hanging under the seat) or like no
     real part is grown again from a seed derived from its own, up to this many times (0:
     never). A shape still so after them says what in its collection's "dp_faults" property
@@ -159,6 +160,9 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
     ``choose_from``: each round shows this many suggestions and keeps one at random, as an
     artist picking among the sidebar's would (1, the default: the round's first pick, an
     ordinary sample of the model; more: one of a farthest-point spread).
+    ``pool``: grow ``count * pool`` shapes (shape j from (seed, j)) and keep the ``count`` that
+    differ most from each other (``pool_shapes``): a batch without near-duplicates. 1, the
+    default, keeps every shape grown.
     """
     if not isinstance(count, int) or count < 1:
         raise DiversePartsError(f"count must be a positive integer, got {count!r}")
@@ -167,17 +171,32 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
     if not isinstance(choose_from, int) or not 1 <= choose_from <= MAX_N:
         raise DiversePartsError(f"choose_from must be an integer from 1 to {MAX_N}, "
                                 f"got {choose_from!r}")
+    check_pool(pool)
     sess = session(category)
     check_model(sess, model)
-    parent = _parent_collection(collection)
+    parent = _parent_collection(collection)  # before growing: a bad name loses no work
+    grown = [synthesize_shape(sess, j, model, iterations, seed, resolution, retries,
+                              choose_from) for j in range(count * pool)]
     out = []
-    for k in range(count):
-        shape = synthesize_shape(sess, k, model, iterations, seed, resolution, retries,
-                                 choose_from)
+    for k, j in enumerate(pool_shapes(grown, count)):
+        shape = grown[j]
         out.append(shape_collection(  # faults the regrowths left are named on it
             f"{category}_{k:04d}", [(p.verts, p.faces, p.label) for p in shape.parts],
-            parent, category, layout_offset(k), faults=shape.faults(), seed=seed, model=model))
+            parent, category, layout_offset(k), faults=shape.faults(), seed=seed, model=model,
+            **({"grown_as": j, "pool": pool} if pool > 1 else {})))
     return out
+
+
+def check_pool(pool: int) -> None:
+    if not isinstance(pool, int) or isinstance(pool, bool) or not 1 <= pool <= MAX_POOL:
+        raise DiversePartsError(f"pool must be an integer from 1 to {MAX_POOL}, got {pool!r}")
+
+
+def pool_shapes(grown: Sequence[SynthesizedShape], count: int) -> list[int]:
+    """Which ``count`` of the grown shapes a batch keeps, in the order grown: all of them when
+    no more were grown, else the farthest-first spread by the Chamfer distance between their
+    normalised surfaces (``engine.spread``), so no two kept shapes are near-duplicates."""
+    return spread_pick_shapes([[(p.verts, p.faces) for p in s.parts] for s in grown], count)
 
 
 def place_collection(coll: bpy.types.Collection, offset: tuple[float, float, float]) -> None:

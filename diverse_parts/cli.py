@@ -140,6 +140,10 @@ def _generate_parser() -> argparse.ArgumentParser:
                    help="each round shows N suggestions and keeps one at random, as an artist "
                         "picking among the sidebar's would (default 1: the round's first pick, "
                         "an ordinary sample of the model)")
+    p.add_argument("--pool", type=int, default=1, metavar="F",
+                   help="grow F x --count shapes and keep the --count that differ most from "
+                        "each other: a batch without near-duplicates (default 1: keep every "
+                        "shape grown; more cannot be split with --shard)")
     p.add_argument("--shard", default=None, help="I/N: only shapes k with k %% N == I")
     p.add_argument("--out", required=True, type=Path)
     return p
@@ -160,9 +164,10 @@ def shape_record(out: Path, name: str, params: dict) -> dict | None:
 
 
 def write_shape_files(out: Path, name: str, coll, parts: list, params: dict,
-                      faults: list[str] | None = None) -> None:
+                      faults: list[str] | None = None, grown_as: int | None = None) -> None:
     """OBJ, GLB, PNG and NPZ of one shape (objects at the origin), then the record (with
-    ``faults``: what may look wrong, ``SynthesizedShape.faults``)."""
+    ``faults``: what may look wrong, ``SynthesizedShape.faults``; ``grown_as``: the rank in
+    its ``--pool`` it was grown as)."""
     import bpy
     import numpy as np
 
@@ -191,7 +196,8 @@ def write_shape_files(out: Path, name: str, coll, parts: list, params: dict,
             files[f.name] = sha256(f)
             os.replace(f, out / f.name)
         rec = {"name": name, "params": params, "labels": [p[2] for p in parts],
-               "files": files, "faults": list(faults or [])}
+               "files": files, "faults": list(faults or []),
+               **({"grown_as": int(grown_as)} if grown_as is not None else {})}
         (tmp / f"{name}.json").write_text(json.dumps(rec, indent=1, sort_keys=True))
         os.replace(tmp / f"{name}.json", out / f"{name}.json")   # last: marks it complete
     finally:
@@ -219,6 +225,13 @@ def generate(argv: list[str]) -> int:
 
     if not 1 <= args.choose_from <= MAX_N:
         raise CLIError(f"--choose-from must be 1..{MAX_N}, got {args.choose_from}", EXIT_USAGE)
+    from .engine.spread import MAX_POOL
+
+    if not 1 <= args.pool <= MAX_POOL:
+        raise CLIError(f"--pool must be 1..{MAX_POOL}, got {args.pool}", EXIT_USAGE)
+    if args.pool > 1 and shard_n > 1:
+        raise CLIError("--pool keeps a spread of the whole batch, so it cannot be split with "
+                       "--shard", EXIT_USAGE)
     import bpy
 
     from . import api
@@ -232,27 +245,44 @@ def generate(argv: list[str]) -> int:
     todo = [k for k in range(args.count) if k % shard_n == shard_i]
     names, sheet, made, skipped = [], [], 0, 0
     faulty: list[str] = []  # "chair_0003 (legs off the rest)"
+    def params_of(k: int) -> dict:  # what a shape's files were made with (resume checks it)
+        return {"category": args.category, "model": args.model, "seed": args.seed,
+                "k": k, "iterations": iterations, "resolution": args.resolution,
+                "retries": args.retries,
+                **({"choose_from": args.choose_from} if args.choose_from != 1 else {}),
+                **({"pool": args.pool, "count": args.count} if args.pool != 1 else {})}
+
+    def grow(j: int):
+        return api.synthesize_shape(sess, j, args.model, iterations, args.seed,
+                                    args.resolution, args.retries, args.choose_from)
+
+    kept: dict[int, tuple[int, object]] = {}  # --pool: shape k -> (its rank grown, the shape)
+    if args.pool > 1 and any(shape_record(out, f"{args.category}_{k:04d}", params_of(k)) is None
+                             for k in todo):  # the spread needs every shape of the pool again
+        grown = [grow(j) for j in progress(range(args.count * args.pool),
+                                           f"{args.category} pool of {args.count * args.pool}")]
+        kept = {k: (j, grown[j]) for k, j in enumerate(api.pool_shapes(grown, args.count))}
     for k in progress(todo, f"{args.category} shapes"):
         name = f"{args.category}_{k:04d}"
-        params = {"category": args.category, "model": args.model, "seed": args.seed,
-                  "k": k, "iterations": iterations, "resolution": args.resolution,
-                  "retries": args.retries,
-                  **({"choose_from": args.choose_from} if args.choose_from != 1 else {})}
+        params = params_of(k)
         rec = shape_record(out, name, params)
+        j = k
         if rec is not None:
             parts, skipped = load_parts(out, name), skipped + 1
             faults = list(rec.get("faults") or [])
+            j = int(rec.get("grown_as", k))
         else:
-            shape = api.synthesize_shape(sess, k, args.model, iterations, args.seed,
-                                         args.resolution, args.retries, args.choose_from)
+            j, shape = kept[k] if kept else (k, grow(k))
             parts = [(p.verts, p.faces, p.label) for p in shape.parts]
             faults = shape.faults()
         coll = api.shape_collection(name, parts, scene.collection, args.category,
-                                    faults=faults, seed=args.seed, model=args.model, index=k)
+                                    faults=faults, seed=args.seed, model=args.model, index=k,
+                                    **({"grown_as": j} if args.pool > 1 else {}))
         if faults:
             faulty.append(f"{name} ({', '.join(faults)})")
         if rec is None:
-            write_shape_files(out, name, coll, parts, params, faults)
+            write_shape_files(out, name, coll, parts, params, faults,
+                              grown_as=j if args.pool > 1 else None)
             made += 1
         api.place_collection(coll, api.layout_offset(k))
         names.append(name)

@@ -116,6 +116,35 @@ def test_a_rerun_choosing_among_more_suggestions_makes_the_shapes_again(runs, tm
         assert "choose_from" not in json.loads((one / f"chair_000{k}.json").read_text())["params"]
 
 
+def test_a_pooled_batch_keeps_the_spread_of_the_shapes_grown_and_resumes(runs, tmp_path,
+                                                                           capsys):
+    """``--pool 2``: 4 shapes grown from (seed, j), the 2 kept that differ most (engine/spread),
+    each with the rank it was grown as; the same as the API's ``generate_shapes(pool=2)``."""
+    out = tmp_path / "pooled"
+    capsys.readouterr()
+    assert dp_main(["generate", *SMALL, "--pool", "2", "--out", str(out)]) == 0
+    assert "2 shapes made, 0 already complete" in capsys.readouterr().out
+    sess = api.session("chair")
+    grown = [api.synthesize_shape(sess, j, "cimle", 1, 3) for j in range(4)]
+    want = api.pool_shapes(grown, 2)
+    assert len(want) == 2 and want == sorted(want)
+    recs = [json.loads((out / f"chair_000{k}.json").read_text()) for k in range(2)]
+    assert [r["grown_as"] for r in recs] == want
+    assert all(r["params"]["pool"] == 2 and r["params"]["count"] == 2 for r in recs)
+    for k, j in enumerate(want):  # shape k is the pool's j-th, part for part
+        parts = cli.load_parts(out, f"chair_000{k}")
+        assert [p[2] for p in parts] == [p.label for p in grown[j].parts]
+        assert all(np.array_equal(a[0], b.verts) for a, b in zip(parts, grown[j].parts))
+    before = {p.name: p.read_bytes() for p in out.glob("chair_*")}
+    assert dp_main(["generate", *SMALL, "--pool", "2", "--out", str(out)]) == 0
+    assert "0 shapes made, 2 already complete" in capsys.readouterr().out
+    assert {p.name: p.read_bytes() for p in out.glob("chair_*")} == before
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    colls = api.generate_shapes("chair", count=2, iterations=1, seed=3, pool=2)
+    assert [c["dp_grown_as"] for c in colls] == want and all(c["dp_pool"] == 2 for c in colls)
+    assert "dp_grown_as" not in api.generate_shapes("chair", count=1, iterations=1, seed=3)[0]
+
+
 def test_blend_reopens_with_collections_parts_and_labels(runs):
     one, _ = runs
     parts = _blend_parts(one / "shapes.blend")
@@ -231,6 +260,10 @@ def test_bad_inputs_fail_clearly_and_leave_nothing(runs, tmp_path, capsys):
         ["generate", "--category", "chair", "--retries", "-1", "--out", str(out)], capsys)
     assert "--choose-from must be 1..64" in _fails(
         ["generate", "--category", "chair", "--choose-from", "0", "--out", str(out)], capsys)
+    assert "--pool must be 1..8" in _fails(
+        ["generate", "--category", "chair", "--pool", "0", "--out", str(out)], capsys)
+    assert "cannot be split with --shard" in _fails(
+        ["generate", *SMALL, "--pool", "2", "--shard", "0/2", "--out", str(out)], capsys)
     assert not out.exists()
     blocker = tmp_path / "a_file"
     blocker.write_text("")
@@ -256,6 +289,8 @@ def test_bad_inputs_fail_clearly_and_leave_nothing(runs, tmp_path, capsys):
         api.generate_shapes("chair", retries=-1)
     with pytest.raises(api.DiversePartsError, match="choose_from must be"):
         api.generate_shapes("chair", choose_from=65)
+    with pytest.raises(api.DiversePartsError, match="pool must be"):
+        api.generate_shapes("chair", pool=9)
 
 
 def test_typical_parts_is_the_bundles_most_common_part_count():

@@ -144,6 +144,28 @@ def shape_ae(ds):
     return B.train_shape_ae(ds, seconds=1.5, cfg=SMALL_AE, log=lambda m: None)
 
 
+def test_keep_spread_keeps_one_of_each_near_duplicate_and_failures_only_when_short():
+    rng = np.random.default_rng(0)
+    cloud = rng.random((E.SURFACE_POINTS, 3)) - 0.5
+    forms = [cloud, cloud * [1, 0.2, 0.2], cloud * [0.2, 1, 1]]  # a cube, a bar, a slab
+
+    def grown(g: int, k: int) -> E.Synthesized:  # the k-th near-copy of form g
+        return E.Synthesized(forms[g] + 1e-4 * k, [], codes=(("f", np.float32(g)),))
+
+    pool = [grown(0, 0), None, grown(0, 1), grown(1, 0), grown(2, 0), grown(1, 1), grown(2, 1)]
+    kept = E.keep_spread(pool, 3)
+    assert sorted(int(x.codes[0][1]) for x in kept) == [0, 1, 2]
+    where = [next(i for i, y in enumerate(pool) if y is x) for x in kept]
+    assert where == sorted(where)                         # in the pool's order
+    assert all(x is y for x, y in zip(E.keep_spread(pool[:3], 3), pool[:3]))  # no larger: as is
+    a, b = grown(0, 0), grown(1, 0)
+    short = E.keep_spread([None, a, None, b], 3)          # 2 grown of 4: both, and one None
+    assert short[0] is a and short[1] is b and short[2] is None
+    pts = np.stack([x.points for x in pool if x is not None])
+    assert sorted(E.keep_spread_points(pts, 3)[:, 0, 1].round(3)) == sorted(
+        np.stack(forms)[:, 0, 1].round(3))
+
+
 def test_parts_off_counts_shapes_and_labels_left_off():
     """A part more than a voxel away, or with a piece touching nothing, is off; failed
     syntheses are neither counted nor in the denominator; regrown shapes are counted."""
@@ -526,12 +548,27 @@ def test_cli_on_three_shapes(tmp_path):
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out2), "--n", "3", "--psn", "none", "--workers", "2",
                  "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
-                 "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines")])
+                 "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines"),
+                 "--synthesis-pool", "2"])
     assert rc == 0
     r2 = json.loads(out2.read_text())
     assert set(r2["diversity"]) == {"retrieval", "test_parts"}
     assert set(r2["synthesis"]) == {"retrieval", "training_set", "imnet_baseline"}
-    assert r2["synthesis"]["retrieval"] == r["synthesis"]["retrieval"]
+    # --synthesis-pool 2: the baselines grow 6 shapes and are scored on the spread of 3
+    assert r2["details"]["rules"]["synthesis_pool"] == 2
+    assert "--synthesis-pool 2" in r2["details"]["command"]
+    assert "(`--synthesis-pool 2`" in R.render_section("chair", r2["details"])
+    assert "synthesis-pool" not in R.render_section("chair", r["details"])
+    retr = B.Retrieval(small, E.open_session("chair", bundle).models.autoencoder,
+                       max_per_shape=2)
+    grown = E.synth_retrieval(retr, small, np.tile(small.test_shapes[:3], 2))
+    assert np.array_equal(grown[:3], E.synth_retrieval(retr, small, small.test_shapes[:3]))
+    ctx = E.synth_context(small, small.test_shapes[:3])
+    kept = E.keep_spread_points(grown, 3)
+    assert r2["details"]["synthesis"]["retrieval"]["cov_pct"] == pytest.approx(
+        E.score_synthesis(kept, ctx)["cov_pct"])
+    assert r2["details"]["synthesis"]["retrieval"]["mmd_e3"] == pytest.approx(
+        E.score_synthesis(kept, ctx)["mmd_e3"])
     # with two PSNs the best is the one with the better verdict figure, not the first set's
     other = json.loads(json.dumps(syn))
     other["cov_pct"], other["seeds"]["cov_pct"]["mean"] = 58.0, 52.0

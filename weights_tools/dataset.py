@@ -20,6 +20,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from diverse_parts.engine.spread import surface_samples
 from diverse_parts.engine.voxelize import VoxelizeError, voxelize
 
 from .disjoint import PartSwallowed, disjoint_parts
@@ -144,19 +145,6 @@ def occupancy_samples(fine: np.ndarray, count: int, rng: np.random.Generator
     ijk = np.stack(np.unravel_index(idx, fine.shape), axis=1)
     pts = (ijk + 0.5) / res - 0.5
     return pts, fine.reshape(-1)[idx].astype(np.uint8)
-
-
-def surface_samples(meshes: Sequence[tuple[np.ndarray, np.ndarray]], count: int,
-                    rng: np.random.Generator) -> np.ndarray:
-    """``count`` points area-weighted on the union of the meshes' triangles."""
-    tris = np.concatenate([np.asarray(v, np.float64)[f] for v, f in meshes])
-    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
-    which = rng.choice(len(tris), count, p=area / area.sum())
-    r1, r2 = rng.random(count), rng.random(count)
-    flip = r1 + r2 > 1  # fold the square onto the triangle: uniform barycentrics
-    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
-    t = tris[which]
-    return t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
 
 
 def subvoxel_counts(fine: np.ndarray) -> np.ndarray:

@@ -39,6 +39,17 @@ def choice_note(choose: int) -> str:
             "choice.")
 
 
+def pool_note(pool: int) -> str:
+    """How the scored shapes were chosen from those grown (``--synthesis-pool``)."""
+    if pool <= 1:
+        return ""
+    return (f" Every method grows {pool} times as many shapes as it is scored on and keeps the "
+            "farthest-first spread of them by CD on 512 points, from their medoid "
+            f"(`--synthesis-pool {pool}`, the add-on's `generate --pool {pool}`): a batch "
+            "without near-duplicates, not the paper's random batch. The training set's row "
+            "stays random draws of real shapes.")
+
+
 START_NOTES = {
     "train": (" The PSNs' shapes grow from real training parts (`--synthesis-start train`: a "
               "training shape's first-label part at its true placement), not from the latent "
@@ -304,7 +315,8 @@ def render_section(category: str, r: dict) -> str:
               f"{r.get('copy_threshold_cd', float('nan')):.4g} (the 5th percentile of the test "
               "shapes' own nearest-training CD, so about 5 % for held-out real shapes)."
               + START_NOTES.get(rules.get("synthesis_start"), "")
-              + choice_note(int(rules.get("synthesis_choose", 1))), "",
+              + choice_note(int(rules.get("synthesis_choose", 1)))
+              + pool_note(int(rules.get("synthesis_pool", 1))), "",
               "| method | COV % | MMD x10^3 | JSD x10^2 | 1-NNA % | novelty NN x10^3 | copies % "
               "| paper COV / MMD / JSD |", "|---|---|---|---|---|---|---|---|"]
         paper = PAPER_SYNTH.get(category, {})

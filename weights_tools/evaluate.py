@@ -56,12 +56,14 @@ from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMe
 from diverse_parts.engine.contact import box_grid
 from diverse_parts.engine.models.pcn import prepare_volume
 from diverse_parts.engine.selection import FilterConfig
+from diverse_parts.engine.spread import (MAX_POOL, SPREAD_POINTS, normalise_points, spread_pick,
+                                         surface_samples)
 
 from . import baselines as B
 from . import metrics as M
 from . import part_types as PT
 from .eval_report import TARGET_COV, seeds_commands, update_results
-from .dataset import load_dataset, surface_samples
+from .dataset import load_dataset
 
 GRID = 64
 N_SUGGESTIONS = 4
@@ -124,12 +126,6 @@ def open_session(category: str, weights: str | Path, filters: Sequence[str] = ()
     if (w / category / "manifest.json").is_file():
         return Session(category, weights_dir=w, filters=cfg)
     raise engine_weights.WeightsError(f"{w}: no manifest.json for category {category!r}")
-
-
-def normalise_points(p: np.ndarray) -> np.ndarray:
-    """Bounding box centred at the origin, longest side 1 (the shape frame)."""
-    lo, hi = p.min(0), p.max(0)
-    return (p - (lo + hi) / 2) / float((hi - lo).max())
 
 
 def shape_points(meshes: list[tuple[np.ndarray, np.ndarray]], seed: int) -> np.ndarray:
@@ -454,6 +450,25 @@ def stack_synthesized(sets: list[Synthesized | None]) -> tuple[np.ndarray, int]:
     """(stacked point sets of the shapes that synthesized, number that failed)."""
     ok = [x.points for x in sets if x is not None]
     return (np.stack(ok) if ok else np.zeros((0, SURFACE_POINTS, 3))), len(sets) - len(ok)
+
+
+def keep_spread(sets: list[Synthesized | None], n: int) -> list[Synthesized | None]:
+    """The ``n`` of a pool's shapes that differ most (``spread_pick`` on SPREAD_POINTS of each
+    one's scored points), in pool order; a pool of ``n`` comes back as it is. Shapes that failed
+    are left out, and only a pool with fewer than ``n`` grown keeps Nones, one per shape short."""
+    if len(sets) <= n:
+        return sets
+    ok = [x for x in sets if x is not None]
+    if len(ok) <= n:
+        return ok + [None] * (n - len(ok))
+    return [ok[i] for i in spread_pick([x.points[:SPREAD_POINTS] for x in ok], n)]
+
+
+def keep_spread_points(points: np.ndarray, n: int) -> np.ndarray:
+    """``keep_spread`` for a baseline's stacked point sets."""
+    if len(points) <= n:
+        return points
+    return points[spread_pick([p[:SPREAD_POINTS] for p in points], n)]
 
 
 def parts_off(sets: list[Synthesized | None]) -> dict:
@@ -965,6 +980,7 @@ def run(args) -> dict:
                        "synthesis_retries": int(getattr(args, "synthesis_retries", 0)),
                        "synthesis_start": getattr(args, "synthesis_start", "prior"),
                        "synthesis_choose": int(getattr(args, "synthesis_choose", 1)),
+                       "synthesis_pool": int(getattr(args, "synthesis_pool", 1)),
                        "initial_part": getattr(args, "initial_part", "first")}
     st = RunState(args, ds, session, psns, ds.test_shapes[:n], result, {})
     sections = set(args.sections.split(","))
@@ -983,7 +999,8 @@ def run(args) -> dict:
         try:
             # Every PSN job is queued first, syntheses before rounds: this process scores the
             # syntheses (and plays the baselines) while the workers go on with the rounds.
-            syn_jobs = {psn: [st.workers.synth(psn, st.shapes, SEED_STRIDE * j,
+            grown = np.tile(st.shapes, args.synthesis_pool)  # the pool: rank k + n r
+            syn_jobs = {psn: [st.workers.synth(psn, grown, SEED_STRIDE * j,
                                                args.synthesis_retries, args.synthesis_start,
                                                args.synthesis_choose)
                               for j in range(args.synthesis_seeds)]
@@ -1058,7 +1075,10 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
     st.lap("synthesis_context", t0)
     syn = {}
     t0 = time.perf_counter()
-    syn["retrieval"] = score_synthesis(synth_retrieval(st.retr, ds, st.shapes), ctx)
+    pool = int(getattr(args, "synthesis_pool", 1))
+    grown = np.tile(st.shapes, pool)
+    syn["retrieval"] = score_synthesis(keep_spread_points(synth_retrieval(st.retr, ds, grown), n),
+                                       ctx)
     st.lap("synthesis_retrieval", t0)
     t0 = time.perf_counter()
     rng = np.random.default_rng(1)
@@ -1074,8 +1094,9 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
         st.lap("synthesis_training_set_draws", t0)
     t0 = time.perf_counter()
     ae, info, trained = st.baseline
-    meshes, empty = B.sample_shape_meshes(ae, n, seed=0)
-    gen = np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)])
+    meshes, empty = B.sample_shape_meshes(ae, n * pool, seed=0)
+    gen = keep_spread_points(np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)]),
+                             n)
     syn["imnet_baseline"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
                              "training": info, "trained_in_this_run": trained}
     st.lap("synthesis_imnet_baseline", t0)
@@ -1090,7 +1111,7 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
 
     for psn in st.psns:
         first, *more = jobs[psn]
-        sets = first.result()
+        sets = keep_spread(first.result(), n)
         gen, failed = stack_synthesized(sets)
         save(f"{psn}_0", sets, gen)
         st.worker_time(f"synthesis_{psn}", first)
@@ -1103,7 +1124,7 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
         if more:
             runs, pool = [psn_rows[psn]], [gen]
             for j, job in enumerate(more, 1):
-                got = job.result()
+                got = keep_spread(job.result(), n)
                 pool.append(stack_synthesized(got)[0])
                 save(f"{psn}_{j}", got, pool[-1])
                 runs.append(score_synthesis(pool[-1], ctx, nearest=nearest))
@@ -1201,6 +1222,8 @@ def command_line(args) -> str:
         parts.append(f"--synthesis-retries {args.synthesis_retries}")
     if getattr(args, "synthesis_choose", 1) != 1:
         parts.append(f"--synthesis-choose {args.synthesis_choose}")
+    if getattr(args, "synthesis_pool", 1) != 1:
+        parts.append(f"--synthesis-pool {args.synthesis_pool}")
     if getattr(args, "initial_part", "first") != "first":
         parts.append(f"--initial-part {args.initial_part}")
     if getattr(args, "synthesis_start", "prior") != "prior":
@@ -1258,6 +1281,11 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    help="each synthesis round shows N suggestions and keeps one at random, as "
                    "an artist choosing among the sidebar's would (default 1: the round's "
                    "first pick, an ordinary sample of the PSN)")
+    p.add_argument("--synthesis-pool", type=int, default=1, metavar="F",
+                   help="grow F times as many shapes as are scored and keep the farthest-first "
+                   "spread of them (engine/spread.py, as generate --pool does), for the PSNs "
+                   "and both baselines alike (default 1: every shape grown is scored, the "
+                   "paper's random batch)")
     p.add_argument("--save-shapes", metavar="FILE.npz",
                    help="write the synthesis section's point sets (test shapes, each PSN's "
                    "seed sets as <psn>_<j>, with <psn>_<j>_ok marking the ranks that grew) "
@@ -1293,6 +1321,10 @@ def main(argv: list[str]) -> int:
     if not 1 <= args.synthesis_choose <= pipeline.MAX_N:
         print(f"evaluate: --synthesis-choose must be 1..{pipeline.MAX_N}, got "
               f"{args.synthesis_choose}",
+              file=sys.stderr)
+        return 2
+    if not 1 <= args.synthesis_pool <= MAX_POOL:
+        print(f"evaluate: --synthesis-pool must be 1..{MAX_POOL}, got {args.synthesis_pool}",
               file=sys.stderr)
         return 2
     if args.merge_into and (args.synthesis_seeds < 2 or not Path(args.merge_into).is_file()):
