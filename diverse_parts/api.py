@@ -152,7 +152,8 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
     scene's), with one mesh object per part named ``<collection>_<label>`` and coloured by label.
 
     ``iterations``: rounds after the initial part (default: the category's typical part count
-    minus one). Shape k depends only on (seed, k) (with ``pool`` 1). Shapes are laid out along +X, 1.5 apart.
+    minus one). With ``pool`` 1, shape k depends only on (seed, k). Shapes are laid out along
+    +X, 1.5 apart.
     ``retries``: a shape left with a part off the rest (legs hanging under the seat) or like no
     real part is grown again from a seed derived from its own, up to this many times (0:
     never). A shape still so after them says what in its collection's "dp_faults" property

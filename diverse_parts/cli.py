@@ -245,6 +245,7 @@ def generate(argv: list[str]) -> int:
     todo = [k for k in range(args.count) if k % shard_n == shard_i]
     names, sheet, made, skipped = [], [], 0, 0
     faulty: list[str] = []  # "chair_0003 (legs off the rest)"
+
     def params_of(k: int) -> dict:  # what a shape's files were made with (resume checks it)
         return {"category": args.category, "model": args.model, "seed": args.seed,
                 "k": k, "iterations": iterations, "resolution": args.resolution,

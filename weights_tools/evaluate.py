@@ -56,8 +56,8 @@ from diverse_parts.engine.assembly import Assembly, AssemblyError, Frame, PartMe
 from diverse_parts.engine.contact import box_grid
 from diverse_parts.engine.models.pcn import prepare_volume
 from diverse_parts.engine.selection import FilterConfig
-from diverse_parts.engine.spread import (MAX_POOL, SPREAD_POINTS, normalise_points, spread_pick,
-                                         surface_samples)
+from diverse_parts.engine import spread
+from diverse_parts.engine.spread import MAX_POOL, SPREAD_POINTS, normalise_points, spread_pick
 
 from . import baselines as B
 from . import metrics as M
@@ -129,8 +129,7 @@ def open_session(category: str, weights: str | Path, filters: Sequence[str] = ()
 
 
 def shape_points(meshes: list[tuple[np.ndarray, np.ndarray]], seed: int) -> np.ndarray:
-    pts = surface_samples(meshes, SURFACE_POINTS, np.random.default_rng(seed))
-    return normalise_points(pts)
+    return spread.shape_points(meshes, SURFACE_POINTS, seed)
 
 
 def voxel_grid(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:

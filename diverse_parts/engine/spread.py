@@ -4,8 +4,9 @@ Random syntheses repeat themselves: two draws near one mode of the model give tw
 chairs, and a batch of 100 then shows fewer designs than it could. Growing more shapes than
 asked (a *pool*) and keeping a farthest-first spread of them, by the Chamfer distance between
 their surfaces, keeps one of each near-duplicate group and lets the rest of the batch reach
-further (docs/RESULTS.md, session 47: on the chair, 100 kept of 200 cover 8 points more of the
-test set, and lie nearer it, than 100 random ones).
+further. How much that covers of a test set depends on the data (docs/RESULTS.md, session 47:
+100 kept of 200 cover about 7 points more of it than 100 random ones on our chairs and
+airplanes, and 3 fewer on our guitars, whose shapes come in tight groups; real shapes alike).
 
 Pure numpy/scipy: the evaluation and the add-on's batch generation call the same functions.
 """
