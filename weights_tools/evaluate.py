@@ -1074,8 +1074,8 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
     st.lap("synthesis_context", t0)
     syn = {}
     t0 = time.perf_counter()
-    pool = int(getattr(args, "synthesis_pool", 1))
-    grown = np.tile(st.shapes, pool)
+    factor = int(getattr(args, "synthesis_pool", 1))  # shapes grown per shape scored
+    grown = np.tile(st.shapes, factor)
     syn["retrieval"] = score_synthesis(keep_spread_points(synth_retrieval(st.retr, ds, grown), n),
                                        ctx)
     st.lap("synthesis_retrieval", t0)
@@ -1093,7 +1093,7 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
         st.lap("synthesis_training_set_draws", t0)
     t0 = time.perf_counter()
     ae, info, trained = st.baseline
-    meshes, empty = B.sample_shape_meshes(ae, n * pool, seed=0)
+    meshes, empty = B.sample_shape_meshes(ae, n * factor, seed=0)
     gen = keep_spread_points(np.stack([shape_points([m], seed=k) for k, m in enumerate(meshes)]),
                              n)
     syn["imnet_baseline"] = {**score_synthesis(gen, ctx), "empty_decodes": empty,
