@@ -161,6 +161,11 @@ def test_keep_spread_keeps_one_of_each_near_duplicate_and_failures_only_when_sho
     a, b = grown(0, 0), grown(1, 0)
     short = E.keep_spread([None, a, None, b], 3)          # 2 grown of 4: both, and one None
     assert short[0] is a and short[1] is b and short[2] is None
+    # the failed ones of the pool are counted, though the spread needs none to stand in
+    assert E.pool_failures(pool, 3) == {"pool_failed": 1, "pool_grown": 7}
+    assert E.pool_failures([None, a, None, b], 3) == {"pool_failed": 2, "pool_grown": 4}
+    assert E.stack_synthesized(short)[1] == 1             # failed: the one shape short
+    assert E.pool_failures(pool[:3], 3) == {}             # no pool: nothing to add
     pts = np.stack([x.points for x in pool if x is not None])
     assert sorted(E.keep_spread_points(pts, 3)[:, 0, 1].round(3)) == sorted(
         np.stack(forms)[:, 0, 1].round(3))
@@ -434,6 +439,11 @@ def test_cli_on_three_shapes(tmp_path):
     assert (f"| cimle | {row['failed']} | {row['parts_off']['regrown']} | "
             f"{row['parts_off']['shapes']} / {row['parts_off']['of']} |") in report
     assert f"| {row['parts_off']['unlike_shapes']} / {row['parts_off']['of']} |" in report
+    assert "brackets how many of the grown" not in report    # no pool: no pool column text
+    pooled = json.loads(json.dumps(r["details"]))
+    pooled["synthesis"]["cimle"].update(pool_failed=2, pool_grown=6)
+    assert (f"| cimle | {row['failed']} (2 of 6 grown) | "
+            in R.render_section("chair", pooled))
     assert "--synthesis-start train" not in report  # the paper's loop: initial parts drawn
     assert r["details"]["rules"]["synthesis_choose"] == 2
     assert "keeps one at random (`--synthesis-choose 2`)" in report

@@ -336,6 +336,9 @@ def render_section(category: str, r: dict) -> str:
                   "after the contact snap, is more than one voxel (64^3) from the assembly or "
                   "has a piece (26-connected) touching nothing. Failed: the synthesis stopped "
                   "(no usable suggestion in a round); those shapes are not in the table. "
+                  + ("Under a pool, failed counts the shapes short of those scored, and the "
+                     "brackets how many of the grown ones failed (others stood in for them). "
+                     if any("pool_failed" in v for v in off.values()) else "")
                   + (f"Regrown (`--synthesis-retries {retries}`, as the add-on's generate "
                      "does): shapes whose first growth left a part off (or failed), kept from a "
                      "later growth from a seed derived from their own (another initial part and "
@@ -354,7 +357,10 @@ def render_section(category: str, r: dict) -> str:
             for k, v in off.items():
                 po = v["parts_off"]
                 labels = ", ".join(f"{n} {c}" for n, c in po["by_label"].items()) or "-"
-                row = (f"| {k} | {v.get('failed', 0)} | {_f(po.get('regrown'), 'd')} | "
+                failed = str(v.get("failed", 0)) + (
+                    f" ({v['pool_failed']} of {v['pool_grown']} grown)" if "pool_failed" in v
+                    else "")
+                row = (f"| {k} | {failed} | {_f(po.get('regrown'), 'd')} | "
                        f"{po['shapes']} / {po['of']} | {labels} |")
                 if unlike_cols:
                     unlike = ", ".join(f"{n} {c}" for n, c in

@@ -463,6 +463,15 @@ def keep_spread(sets: list[Synthesized | None], n: int) -> list[Synthesized | No
     return [ok[i] for i in spread_pick([x.points[:SPREAD_POINTS] for x in ok], n)]
 
 
+def pool_failures(grown: list[Synthesized | None], n: int) -> dict:
+    """What ``--synthesis-pool`` adds to a row's ``failed`` (the shapes short of the ``n``
+    scored): ``pool_failed``, how many of the ``grown`` failed, others standing in for them,
+    of ``pool_grown``. Empty for a pool of ``n`` (no pool)."""
+    if len(grown) <= n:
+        return {}
+    return {"pool_failed": sum(1 for x in grown if x is None), "pool_grown": len(grown)}
+
+
 def keep_spread_points(points: np.ndarray, n: int) -> np.ndarray:
     """``keep_spread`` for a baseline's stacked point sets."""
     if len(points) <= n:
@@ -1112,13 +1121,14 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
         first, *more = jobs[psn]
         sets = keep_spread(first.result(), n)
         gen, failed = stack_synthesized(sets)
+        failed_in_pool = pool_failures(first.result(), n)
         save(f"{psn}_0", sets, gen)
         st.worker_time(f"synthesis_{psn}", first)
         t0 = time.perf_counter()
         nearest: list[int] = []  # every seed set's shapes' nearest test shapes, for the types
         kept = [x for x in sets if x is not None]
         psn_rows[psn] = {**score_synthesis(gen, ctx, nearest=nearest), "failed": failed,
-                         "parts_off": parts_off(sets)}
+                         **failed_in_pool, "parts_off": parts_off(sets)}
         st.lap(f"synthesis_{psn}_scoring", t0)
         if more:
             runs, pool = [psn_rows[psn]], [gen]
