@@ -196,8 +196,11 @@ def check_pool(pool: int) -> None:
 def pool_shapes(grown: Sequence[SynthesizedShape], count: int) -> list[int]:
     """Which ``count`` of the grown shapes a batch keeps, in the order grown: all of them when
     no more were grown, else the farthest-first spread by the Chamfer distance between their
-    normalised surfaces (``engine.spread``), so no two kept shapes are near-duplicates."""
-    return spread_pick_shapes([[(p.verts, p.faces) for p in s.parts] for s in grown], count)
+    normalised surfaces (``engine.spread``), so no two kept shapes are near-duplicates. The
+    spread is of the whole shapes (``SynthesizedShape.faulty`` false); faulty ones are kept
+    only where fewer than ``count`` grew whole."""
+    return spread_pick_shapes([[(p.verts, p.faces) for p in s.parts] for s in grown], count,
+                              whole=[not s.faulty() for s in grown])
 
 
 def place_collection(coll: bpy.types.Collection, offset: tuple[float, float, float]) -> None:

@@ -142,8 +142,8 @@ def _generate_parser() -> argparse.ArgumentParser:
                         "an ordinary sample of the model)")
     p.add_argument("--pool", type=int, default=1, metavar="F",
                    help="grow F x --count shapes and keep the --count that differ most from "
-                        "each other: a batch without near-duplicates (default 1: keep every "
-                        "shape grown; more cannot be split with --shard)")
+                        "each other, among those grown whole: a batch without near-duplicates "
+                        "(default 1: keep every shape grown; more cannot be split with --shard)")
     p.add_argument("--shard", default=None, help="I/N: only shapes k with k %% N == I")
     p.add_argument("--out", required=True, type=Path)
     return p

@@ -161,6 +161,11 @@ def test_keep_spread_keeps_one_of_each_near_duplicate_and_failures_only_when_sho
     a, b = grown(0, 0), grown(1, 0)
     short = E.keep_spread([None, a, None, b], 3)          # 2 grown of 4: both, and one None
     assert short[0] is a and short[1] is b and short[2] is None
+    # a shape with a part off or unlike any real one is kept only where too few are whole
+    broken = E.Synthesized(forms[0] * 3, ["legs"], codes=(("f", np.float32(9)),))
+    unreal = E.Synthesized(forms[1] * 3, [], unlike=("back",), codes=(("f", np.float32(8)),))
+    assert not any(x is broken or x is unreal for x in E.keep_spread(pool + [broken, unreal], 3))
+    assert sum(x is broken for x in E.keep_spread([a, broken, None, b], 3)) == 1
     # the failed ones of the pool are counted, though the spread needs none to stand in
     assert E.pool_failures(pool, 3) == {"pool_failed": 1, "pool_grown": 7}
     assert E.pool_failures([None, a, None, b], 3) == {"pool_failed": 2, "pool_grown": 4}

@@ -50,6 +50,8 @@ def test_farthest_first_starts_at_the_medoid_and_takes_the_farthest_next():
     # then 1 and 10 are both 1 away: the lower index first
     assert S.farthest_first(d, 5) == [2, 4, 0, 1, 3]
     assert S.farthest_first(d, 2) == [2, 4] and S.farthest_first(d, 0) == []
+    # going on from given shapes: 0 and 1 kept, then 11 (10 away), then 10 and 2 (1 away each)
+    assert S.farthest_first(d, 5, start=[0, 1]) == [0, 1, 4, 2, 3]
     with pytest.raises(ValueError, match="cannot keep 6 of 5"):
         S.farthest_first(d, 6)
 
@@ -70,3 +72,21 @@ def test_spread_pick_keeps_one_shape_of_each_near_duplicate_group():
     assert kept == sorted(kept)                      # in the pool's order
     assert sorted(group[i] for i in kept) == [0, 1, 2, 3]
     assert S.spread_pick(pool[:3], 5) == [0, 1, 2]   # a pool no larger than asked: all of it
+
+
+def test_spread_pick_spreads_the_whole_shapes_and_fills_in_with_faulty_ones_only_when_short():
+    x = np.array([0.0, 1.0, 2.0, 10.0, 11.0, 30.0])  # 30: the broken one, far from the rest
+    pool = [np.array([[v, 0.0, 0.0]]) for v in x]
+    assert 5 in S.spread_pick(pool, 3)                # unmasked, the outlier is kept
+    whole = [True, True, True, True, True, False]
+    kept = S.spread_pick(pool, 3, whole=whole)
+    assert 5 not in kept and len(kept) == 3 and kept == sorted(kept)
+    assert kept == sorted(S.spread_pick(pool[:5], 3))  # the spread of the whole ones alone
+    # two whole of six (2 and 10): both kept, then the faulty ones farthest from them (30,
+    # then 0, 2 away from 2, before 11, 1 away from 10)
+    few = [False, False, True, True, False, False]
+    assert S.spread_pick(pool, 3, whole=few) == [2, 3, 5]
+    assert S.spread_pick(pool, 4, whole=few) == [0, 2, 3, 5]
+    assert S.spread_pick(pool, 2, whole=[False] * 6) == S.spread_pick(pool, 2)  # none whole
+    with pytest.raises(ValueError, match="whole has 2 entries"):
+        S.spread_pick(pool, 3, whole=[True, False])

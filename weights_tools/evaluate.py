@@ -454,13 +454,16 @@ def stack_synthesized(sets: list[Synthesized | None]) -> tuple[np.ndarray, int]:
 def keep_spread(sets: list[Synthesized | None], n: int) -> list[Synthesized | None]:
     """The ``n`` of a pool's shapes that differ most (``spread_pick`` on SPREAD_POINTS of each
     one's scored points), in pool order; a pool of ``n`` comes back as it is. Shapes that failed
-    are left out, and only a pool with fewer than ``n`` grown keeps Nones, one per shape short."""
+    are left out, and only a pool with fewer than ``n`` grown keeps Nones, one per shape short.
+    As the add-on's ``api.pool_shapes``, the spread is of the whole shapes (no part off or
+    unlike any real one), and faulty ones fill in only where fewer than ``n`` are whole."""
     if len(sets) <= n:
         return sets
     ok = [x for x in sets if x is not None]
     if len(ok) <= n:
         return ok + [None] * (n - len(ok))
-    return [ok[i] for i in spread_pick([x.points[:SPREAD_POINTS] for x in ok], n)]
+    return [ok[i] for i in spread_pick([x.points[:SPREAD_POINTS] for x in ok], n,
+                                       whole=[not (x.off or x.unlike) for x in ok])]
 
 
 def pool_failures(grown: list[Synthesized | None], n: int) -> dict:

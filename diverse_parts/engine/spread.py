@@ -72,20 +72,21 @@ def chamfer_matrix(sets: Sequence[np.ndarray]) -> np.ndarray:
     return out
 
 
-def farthest_first(d: np.ndarray, k: int) -> list[int]:
+def farthest_first(d: np.ndarray, k: int, start: Sequence[int] = ()) -> list[int]:
     """``k`` indices of a farthest-first traversal of the distance matrix ``d``, from its medoid
-    (the shape nearest all others: starting from an outlier would keep one more outlier). Each
-    next pick is the shape farthest from every one already kept; ties go to the lower index,
-    so the pick is deterministic."""
+    (the shape nearest all others: starting from an outlier would keep one more outlier), or
+    going on from the shapes ``start`` (kept first, in their order). Each next pick is the shape
+    farthest from every one already kept; ties go to the lower index, so the pick is
+    deterministic."""
     n = len(d)
-    if not 0 <= k <= n:
+    if not 0 <= k <= n or len(start) > k:
         raise ValueError(f"cannot keep {k} of {n} shapes")
     if k == 0:
         return []
-    first = int(d.sum(1).argmin())
-    kept, gap = [first], d[first].copy()
-    gap[first] = -np.inf
-    for _ in range(k - 1):
+    kept = [int(i) for i in start] or [int(d.sum(1).argmin())]
+    gap = d[kept].min(0)
+    gap[kept] = -np.inf
+    for _ in range(k - len(kept)):
         j = int(gap.argmax())
         kept.append(j)
         gap = np.minimum(gap, d[j])
@@ -93,17 +94,33 @@ def farthest_first(d: np.ndarray, k: int) -> list[int]:
     return kept
 
 
-def spread_pick(point_sets: Sequence[np.ndarray], k: int) -> list[int]:
-    """Which ``k`` of the shapes (their ``shape_points``) to keep, in the pool's order."""
-    if k >= len(point_sets):
-        return list(range(len(point_sets)))
-    return sorted(farthest_first(chamfer_matrix(point_sets), k))
+def spread_pick(point_sets: Sequence[np.ndarray], k: int,
+                whole: Sequence[bool] | None = None) -> list[int]:
+    """Which ``k`` of the shapes (their ``shape_points``) to keep, in the pool's order.
+
+    ``whole``: per shape, False where it has a fault (a part off the rest, or like no real
+    one). The spread is then taken among the whole shapes alone, and faulty ones only fill a
+    pool with fewer than ``k`` whole shapes (farthest-first from the whole ones): a broken
+    shape lies far from the rest, so a spread of everything would prefer it."""
+    n = len(point_sets)
+    if k >= n:
+        return list(range(n))
+    d = chamfer_matrix(point_sets)
+    ok = np.ones(n, bool) if whole is None else np.asarray(whole, bool)
+    if len(ok) != n:
+        raise ValueError(f"whole has {len(ok)} entries for {n} shapes")
+    good = np.flatnonzero(ok)
+    if len(good) >= k:
+        return sorted(int(good[i]) for i in farthest_first(d[np.ix_(good, good)], k))
+    return sorted(farthest_first(d, k, start=list(good)))
 
 
 def spread_pick_shapes(shapes: Sequence[Sequence[tuple[np.ndarray, np.ndarray]]], k: int,
-                       points: int = SPREAD_POINTS) -> list[int]:
+                       points: int = SPREAD_POINTS, whole: Sequence[bool] | None = None
+                       ) -> list[int]:
     """``spread_pick`` for shapes given as their parts' meshes ((verts, faces) each); shape i's
     points are drawn with seed i, so the pick depends on the shapes alone."""
     if k >= len(shapes):
         return list(range(len(shapes)))
-    return spread_pick([shape_points(m, points, seed=i) for i, m in enumerate(shapes)], k)
+    return spread_pick([shape_points(m, points, seed=i) for i, m in enumerate(shapes)], k,
+                       whole)
