@@ -3,6 +3,7 @@ determinism, shards == one run, resume, the .blend / .glb outputs, rerolls that 
 named part, and clear failures for bad input (skipped only while the weights are missing)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -128,6 +129,18 @@ def test_a_pooled_batch_keeps_the_spread_of_the_shapes_grown_and_resumes(runs, t
     grown = [api.synthesize_shape(sess, j, "cimle", 1, 3) for j in range(4)]
     want = api.pool_shapes(grown, 2)
     assert len(want) == 2 and want == sorted(want)
+
+    def broken(shape):  # its added part 5 voxels off the rest: a fault the regrowths leave
+        last = dataclasses.replace(shape.parts[-1],
+                                   scores={**shape.parts[-1].scores, "gap_voxels": 5.0})
+        return dataclasses.replace(shape, parts=shape.parts[:-1] + [last])
+
+    marked = [broken(s) if j == want[0] else s for j, s in enumerate(grown)]
+    whole = [j for j, s in enumerate(marked) if not s.faulty()]
+    assert marked[want[0]].faulty() and len(whole) >= 2
+    assert set(api.pool_shapes(marked, 2)) <= set(whole)  # the spread is of the whole ones
+    only = [s if j == whole[0] else broken(s) for j, s in enumerate(grown)]
+    assert whole[0] in api.pool_shapes(only, 2)   # too few whole: the faulty ones fill in
     recs = [json.loads((out / f"chair_000{k}.json").read_text()) for k in range(2)]
     assert [r["grown_as"] for r in recs] == want
     assert all(r["params"]["pool"] == 2 and r["params"]["count"] == 2 for r in recs)
