@@ -44,7 +44,8 @@ def pool_note(pool: int) -> str:
     if pool <= 1:
         return ""
     return (f" Every method grows {pool} times as many shapes as it is scored on and keeps the "
-            "farthest-first spread of them by CD on 512 points, from their medoid "
+            "farthest-first spread of them by CD on 512 points, from their medoid, taken among "
+            "the PSNs' shapes grown whole (no part off or unlike any real one) "
             f"(`--synthesis-pool {pool}`, the add-on's `generate --pool {pool}`): a batch "
             "without near-duplicates, not the paper's random batch. The training set's row "
             "stays random draws of real shapes.")
