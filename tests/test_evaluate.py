@@ -176,6 +176,27 @@ def test_keep_spread_keeps_one_of_each_near_duplicate_and_failures_only_when_sho
         np.stack(forms)[:, 0, 1].round(3))
 
 
+def test_pending_plays_and_times_its_rounds_once():
+    """A second ``result()`` (the pooled synthesis reads the grown set twice) neither plays
+    the rounds again nor counts their worker time twice."""
+    from concurrent.futures import Future
+
+    calls = []
+
+    def local():
+        calls.append(1)
+        return ["a", "b"], 2.5
+
+    p = E.Pending([], [], 2, local=local)
+    first = p.result()
+    assert p.result() is first and calls == [1] and p.seconds == 2.5
+    f0, f1 = Future(), Future()
+    f0.set_result((["x"], 1.0))
+    f1.set_result((["y"], 3.0))
+    q = E.Pending([[1], [0]], [f0, f1], 2)
+    assert q.result() == ["y", "x"] and q.result() == ["y", "x"] and q.seconds == 4.0
+
+
 def test_parts_off_counts_shapes_and_labels_left_off():
     """A part more than a voxel away, or with a piece touching nothing, is off; failed
     syntheses are neither counted nor in the denominator; regrown shapes are counted."""

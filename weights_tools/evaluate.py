@@ -868,23 +868,28 @@ def _worker_synth(psn: str, ranks: list[int], shapes: list[int], offset: int = 0
 class Pending:
     """A PSN's rounds over the test shapes, queued: ``result()`` waits for them and gives them
     back in test order; ``seconds`` is then the time the workers spent on them (they run in
-    parallel with each other and with this process's own stages)."""
+    parallel with each other and with this process's own stages). The rounds are played and
+    timed once: a second ``result()`` gives the same list back."""
 
     def __init__(self, chunks: list[list[int]], futures: list, n: int,
                  local: Callable[[], tuple[list, float]] | None = None):
         self.chunks, self.futures, self.n, self.local = chunks, futures, n, local
         self.seconds = 0.0
+        self._out: list | None = None
 
     def result(self) -> list:
+        if self._out is not None:
+            return self._out
         if self.local is not None:
-            out, self.seconds = self.local()
-            return out
+            self._out, self.seconds = self.local()
+            return self._out
         out: list = [None] * self.n
         for c, f in zip(self.chunks, self.futures):
             values, sec = f.result()
             self.seconds += sec
             for r, v in zip(c, values):
                 out[r] = v
+        self._out = out
         return out
 
 
@@ -1122,9 +1127,10 @@ def synthesis_section(st: RunState, jobs: dict[str, list[Pending]]) -> dict:
 
     for psn in st.psns:
         first, *more = jobs[psn]
-        sets = keep_spread(first.result(), n)
+        grown_sets = first.result()
+        sets = keep_spread(grown_sets, n)
         gen, failed = stack_synthesized(sets)
-        failed_in_pool = pool_failures(first.result(), n)
+        failed_in_pool = pool_failures(grown_sets, n)
         save(f"{psn}_0", sets, gen)
         st.worker_time(f"synthesis_{psn}", first)
         t0 = time.perf_counter()
