@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from diverse_parts.engine import weights
-from diverse_parts.engine.models.part_bank import FLOOR, PartCodeBank
+from diverse_parts.engine.models.part_bank import (EXTENT_SHARE, FLOOR, PartCodeBank,
+                                                   grid_extent, mesh_extent)
 from diverse_parts.engine.selection import CandidateScores, FilterConfig, select_diverse
 
 
@@ -89,6 +90,38 @@ def test_without_held_out_parts_a_threshold_is_the_codes_leave_one_out_percentil
                             0.5 + rng.normal(0, 0.2, (400, 16))]).clip(0, 1)
     within = bank.plausible(fresh, np.r_[np.zeros(400, int), np.ones(400, int)]).mean()
     assert 0.85 < within <= 1.0
+
+
+def test_grid_and_mesh_extents_are_the_placed_boxes():
+    occ = np.zeros((2, 32, 32, 32), bool)
+    occ[0, 4:12, :, 10] = True   # 8 cells in x, all 32 in y, one in z
+    got = grid_extent(occ, np.array([0.5, 1.0]))
+    np.testing.assert_allclose(got[0], [8 / 32 * 0.5, 0.5, 1 / 32 * 0.5])
+    np.testing.assert_array_equal(got[1], 0.0)  # empty
+    cube = np.array([[-0.5, -0.25, 0.0], [0.5, 0.25, 0.1]])
+    np.testing.assert_allclose(mesh_extent(cube, 0.4), [0.4, 0.2, 0.04])
+
+
+def test_floors_are_a_share_of_a_low_percentile_of_real_boxes_per_label_and_axis(tmp_path):
+    rng = np.random.default_rng(1)
+    codes = rng.random((45, 8))
+    labels = np.r_[np.zeros(40, int), np.ones(4, int), 0]
+    ext = np.c_[rng.uniform(0.2, 0.4, 45), rng.uniform(0.5, 0.6, 45), rng.uniform(0.1, 0.2, 45)]
+    ext[7] = (0.01, 0.55, 0.15)  # one real part broken small: the percentile steps over it
+    bank = PartCodeBank.fit(codes, labels, ("legs", "rare"), extents=ext, extent_percentile=5.0)
+    own = ext[labels == 0]
+    want = EXTENT_SHARE * np.percentile(own, 5.0, axis=0)
+    np.testing.assert_allclose(bank.config.min_extent[0], want, atol=1e-4)
+    assert bank.config.min_extent[0][0] > 0.05  # not half of the broken 0.01
+    assert bank.config.min_extent[1] == ()  # 4 parts: too few for a floor
+    probe = np.array([want + 0.01, want * [0.9, 1.1, 1.1], want * [1.1, 1.1, 0.5], want * 0.1])
+    np.testing.assert_array_equal(bank.undersized(probe, [0, 0, 0, 1]), [False, True, True, False])
+    # banks from before the floors: never undersized
+    assert not PartCodeBank.fit(codes, labels, ("legs", "rare")).undersized(probe, [0] * 4).any()
+    # the floors travel with the weights
+    weights.save_module(tmp_path, "part_bank", bank, bank.config)
+    back = weights.load_module(tmp_path, "part_bank")
+    np.testing.assert_array_equal(back.undersized(probe, [0, 0, 0, 1]), [False, True, True, False])
 
 
 def test_bank_round_trips_through_a_weights_file(tmp_path):
@@ -189,6 +222,16 @@ def test_bank_stage_builds_from_a_runs_pcn_and_joins_a_bundle(tmp_path):
     for lb, name in enumerate(built.config.labels):
         assert got["part_bank_threshold"][name] == pytest.approx(
             leave_one_out_threshold(built, lb), abs=1e-6)
+    # the box floors: half the 1st percentile of the real training parts' placed boxes
+    from weights_tools.train_bank import real_extents
+    from weights_tools.train_pcn import _get, prepare_data
+    ds = load_dataset(data)
+    pd = prepare_data(ds)
+    ext, lab = real_extents(pd, pd.train), np.asarray(_get(ds, "parts", "label"))[pd.train]
+    assert (ext > 0).all()
+    for lb, name in enumerate(built.config.labels):
+        np.testing.assert_allclose(got["part_bank_min_extent"][name],
+                                   0.5 * np.percentile(ext[lab == lb], 1.0, axis=0), atol=1e-4)
     before = {p.name: p.read_bytes() for p in bundle.iterdir()}
     limit = export.MAX_BYTES
     try:
@@ -204,3 +247,41 @@ def test_bank_stage_builds_from_a_runs_pcn_and_joins_a_bundle(tmp_path):
     assert loaded["manifest"]["metrics"]["part_bank_codes"] == got["part_bank_codes"]
     # the data is not the bundle's: the manifest says where the bank came from
     assert loaded["manifest"]["dataset"]["models_from"]["part_bank"]["stage"] == "bank"
+
+
+def test_a_mesh_smaller_than_any_real_part_is_held_back_and_says_so():
+    """Session 49: the evaluation's chair of seed 61 stood on a bare pole 0.04 wide (real legs
+    are 0.19 or more): its legs' voxel reconstruction kept a star base the implicit field
+    dropped, so the code passed the bank. The bank's floors judge the mesh and hold such legs
+    back; a round shows one only when too few others mesh, and says why."""
+    from diverse_parts.engine.assembly import Assembly, Frame
+    from diverse_parts.engine.session import Session
+
+    s = Session("chair")
+    bank, legs = s.models.part_bank, s.labels.index("legs")
+    floors = bank.config.min_extent
+    assert len(floors[legs]) == 3 and min(floors[legs]) > 0.05
+
+    def grown_legs():
+        shape = s.synthesize(iterations=2, branching=1, seed=61, model="cddpm", retries=0)[0]
+        part = next(p for p in shape.parts if p.label == "legs")
+        return shape, part, part.verts.max(0) - part.verts.min(0)  # unit frame: shape units
+
+    shape, part, box = grown_legs()
+    assert not part.scores["undersized"] and part.scores["plausible"] and not shape.faulty()
+    assert (box >= np.asarray(floors[legs])).all()
+    # the same chair with a bank from before the floors: a pole under the floors
+    bank.config.min_extent = ()
+    shape, part, box = grown_legs()
+    assert (box < np.asarray(floors[legs])).any() and max(box[:2]) < 0.1
+    # floors no mesh reaches: a round still shows n parts, each saying why
+    bank.config.min_extent = tuple((9.0, 9.0, 9.0) for _ in s.labels)
+    rnd = s.suggest(Assembly([shape.parts[0].as_part()], Frame((0.0, 0.0, 0.0), 1.0)), n=2,
+                    model="cddpm", seed=0)
+    assert len(rnd.suggestions) == 2 and rnd.filter_stats["undersized"] >= 2
+    for sug in rnd.suggestions:
+        assert sug.scores["undersized"] and not sug.scores["plausible"]
+        assert f"smaller than any real {sug.label}" in sug.caveats()
+    grown = s.synthesize(iterations=1, branching=1, seed=3, model="cddpm", retries=0)[0]
+    assert grown.faulty() and grown.faults() == [f"{grown.parts[1].label} smaller than any "
+                                                 f"real one"]

@@ -30,6 +30,7 @@ from .assembly import Assembly, AssemblyError, Frame, PartMesh
 from .contact import ContactField, left_off, snap
 from .extract import COARSE, extract_part_mesh
 from .meshing import MeshingError
+from .models.part_bank import mesh_extent
 from .models.pcn import prepare_volume
 from .models.placement_sampler import apply_residual
 from .models.psn import sharpen_codes
@@ -90,7 +91,9 @@ class Suggestion:
         bad of the rest). Empty for parts that pass, and for initial parts (no scores)."""
         sc = self.scores
         out = []
-        if not sc.get("plausible", True):
+        if sc.get("undersized"):
+            out.append(f"smaller than any real {self.label}")
+        elif not sc.get("plausible", True):
             out.append(f"unlike any real {self.label}")
         if left_off(sc.get("gap_voxels", 0.0), sc.get("detached_pieces", 0)):
             out.append("off the assembly")
@@ -674,6 +677,10 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
                        filters.contact_shell)
             shift, gap, pieces = got.shift, got.gap, got.detached
             ti = ti + shift
+        # The mesh, not the voxel reconstruction: a star base's spokes the voxel decoder keeps
+        # can vanish in the implicit field, leaving a bare pole (docs/RESULTS.md, session 49).
+        small = models.part_bank is not None and bool(models.part_bank.undersized(
+            mesh_extent(verts, si)[None], labels[i:i + 1])[0])
         sug = Suggestion(
             verts=to_world(verts, si, ti, cond.frame), faces=faces,                   # 9
             label=models.labels[int(labels[i])], label_prob=float(label_prob[i]),
@@ -685,10 +692,13 @@ def propose(models: Models, cond: Condition, n: int, model: str, seed: int,
                     "snap": float(np.linalg.norm(shift)), "gap_voxels": float(gap),
                     "detached_pieces": int(pieces), "passed": rank < passing,
                     "wanted": label_ok is None or bool(label_ok[i]),
-                    "plausible": scores.implausible is None or not bool(scores.implausible[i])})
-        if rank < plausible and left_off(gap, pieces) and len(held) < max(n, 4):
-            held.append(sug)
-            stats.detached += 1
+                    "plausible": not small and (scores.implausible is None
+                                                or not bool(scores.implausible[i])),
+                    "undersized": small})
+        if rank < plausible and (left_off(gap, pieces) or small) and len(held) < max(n, 4):
+            held.append(sug)  # shown only if too few others mesh, as a detached part is
+            stats.detached += not small
+            stats.undersized += small
             continue
         if rank < passing:
             stats.kept += 1

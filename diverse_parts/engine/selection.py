@@ -61,6 +61,7 @@ class FilterStats:
     fallback: int = 0  # returned although filtered out, because too few candidates passed
     detached: int = 0  # passed at 32^3 but its mesh does not reach the assembly: held back
     implausible: int = 0  # passed (and kept), but unlike every real part of its label (part bank)
+    undersized: int = 0   # meshed smaller than the part bank's floor for its label: held back
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)

@@ -104,13 +104,15 @@ class SynthesizedShape:
 
     def parts_unlike(self) -> list[str]:
         """Labels of the added parts the bundle's part bank found like no real part of their
-        label (a round shows one only when no other candidate passes)."""
+        label, or smaller than any (a round shows one only when no other candidate passes)."""
         return [p.label for p in self.parts[1:] if not p.scores.get("plausible", True)]
 
     def faults(self) -> list[str]:
-        """What may look wrong, in words ("legs off the rest", "back unlike any real one")."""
+        """What may look wrong, in words ("legs off the rest", "back unlike any real one",
+        "legs smaller than any real one")."""
         return ([f"{lb} off the rest" for lb in self.parts_off()]
-                + [f"{lb} unlike any real one" for lb in self.parts_unlike()])
+                + [f"{p.label} {'smaller than' if p.scores.get('undersized') else 'unlike'} "
+                   f"any real one" for p in self.parts[1:] if not p.scores.get("plausible", True)])
 
     def faulty(self) -> bool:
         """A part off the rest or like no real part: what ``synthesize`` grows again."""

@@ -1,13 +1,13 @@
 """Render synthesized shapes (evaluation seeds) with their parts' pieces:
-show.py CAT PSN OUT.png K..."""
-import sys, numpy as np, torch
+show.py CAT PSN OUT.png K... (env WEIGHTS: a bundle other than the shipped one)"""
+import os, sys, numpy as np, torch
 sys.path.insert(0, '.')
 import bpy
 from weights_tools.evaluate import open_session
 from weights_tools.dataset import load_dataset
 from diverse_parts.render import render_contact_sheet
 cat, psn, out, ks = sys.argv[1], sys.argv[2], sys.argv[3], [int(a) for a in sys.argv[4:]]
-s = open_session(cat, f'diverse_parts/weights/{cat}')
+s = open_session(cat, os.environ.get('WEIGHTS', f'diverse_parts/weights/{cat}'))
 ds = load_dataset(f'data/{cat}')
 shapes, names = [], []
 for k in ks:
@@ -15,5 +15,6 @@ for k in ks:
     leaf = s.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1, seed=k, model=psn,
                     retries=0)[0]  # grown once, as the evaluation's tables do
     shapes.append([(p.verts, p.faces, p.label) for p in leaf.parts])
-    names.append(f"{k}: " + ",".join(f"{p.label[:2]}{int(p.scores['detached_pieces'])}" for p in leaf.parts[1:]))
+    names.append(f"{k}: " + ",".join(f"{p.label[:2]}{int(p.scores['detached_pieces'])}" for p in leaf.parts[1:])
+                 + (" " + "; ".join(leaf.faults()) if leaf.faults() else ""))
 render_contact_sheet(shapes, out, cols=4, tile=300, names=names)
