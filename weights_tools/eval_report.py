@@ -349,8 +349,10 @@ def render_section(category: str, r: dict) -> str:
                      "shape with a part off again: `--synthesis-retries 2`).")]
             if unlike_cols:
                 L += ["Unlike any real part: an added part farther from every training part of "
-                      "its label than the bundle's part bank allows (a round shows one only when "
-                      "no other candidate passes)."]
+                      "its label than the bundle's part bank allows, or (banks since session 49) "
+                      "whose mesh is smaller along some axis than half the 1st percentile of its "
+                      "label's real training parts (a round shows one only when no other "
+                      "candidate passes)."]
             L += ["", "| method | failed | regrown | shapes with a part off | parts off, by label |"
                   + (" shapes with a part unlike any real one | unlike, by label |"
                      if unlike_cols else ""),
