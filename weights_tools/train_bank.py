@@ -5,8 +5,9 @@ writes ``<run>/weights/part_bank`` (``engine/models/part_bank.py``): the codes o
 split's parts as the run's PCN reconstructs them (each reconstruction encoded again, as
 ``pipeline.reconstruction_code`` encodes a candidate's), and per label the distance that the
 training parts stay within ``percentile`` % of the time, each measured to the nearest other
-training part (leave-one-out), and per label and axis the floor of a placed part's box: half the
-1st percentile of the real training parts' boxes at their scales (``part_bank.grid_extent``). The test split only checks it afterwards (how many test parts
+training part (leave-one-out), and per label and axis the floor of a placed part's box: half
+the 1st percentile of the real training parts' boxes at their scales
+(``part_bank.grid_extent``). The test split only checks it afterwards (how many test parts
 fall within): the evaluation scores bundles on those parts, so no shipped number is fitted to
 them. Nothing trains: it reads the pcn stage, so it must run again after that one and after
 ``reconstruction`` (not after ``placement`` or the PSNs).

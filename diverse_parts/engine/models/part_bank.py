@@ -17,8 +17,8 @@ is left out of it, so the evaluation that scores a bundle on those parts is not 
 the bundle (bundles before session 43 took the percentile of the test parts' distances).
 
 A code near a real part's can still decode, at the size the head places it, to a part far
-smaller than any real one: session 49 found 5 of 100 synthesized chairs standing on a bare pole
-0.04-0.09 of the shape frame wide, where the narrowest reconstruction of real training legs is
+smaller than any real one: session 49 found 6 of 100 synthesized chairs standing on a bare pole or
+a stub 0.04-0.15 of the shape frame wide, where the narrowest reconstruction of real training legs is
 0.19 wide; their voxel reconstructions kept the star base's spokes, which the implicit field
 dropped. So the bank also keeps, per label and axis, a floor on the box of a placed part's mesh
 (``min_extent``): ``extent_share`` of the ``extent_percentile``-th percentile of its training
@@ -77,8 +77,9 @@ class PartBankConfig(ConfigBase):
     threshold: tuple = ()         # per label: the largest plausible distance (per-dim RMS)
     percentile: float = PERCENTILE
     floor: float = FLOOR
-    # per label: the (x, y, z) box floor of a placed part (``extent_share`` of the smallest of
-    # its training parts' reconstructions); () in banks before session 49: no floor
+    # per label: the (x, y, z) box floor of a placed part (``extent_share`` of the
+    # ``extent_percentile``-th percentile of its real training parts' placed boxes); () in
+    # banks before session 49: no floor
     min_extent: tuple = ()
     extent_share: float = EXTENT_SHARE
     extent_percentile: float = EXTENT_PERCENTILE
