@@ -2,11 +2,10 @@
 reconstructions of real training parts (decoded at their true placement, meshed at 64).
 part_boxes.py CATEGORY DATA PSN N_REAL_PER_LABEL OUT.json
 Each row: label, id, part box size (x, y, z), the shape box's size, the part's area, faults."""
-import sys, json, numpy as np, torch
+import sys, json, numpy as np
 from weights_tools.dataset import load_dataset
 from weights_tools.evaluate import open_session
-from diverse_parts.engine import pipeline
-from diverse_parts.engine.assembly import AssemblyError, Frame, PartMesh
+from common import decoded_at_placement, seed_set0_leaves
 
 cat, data, psn, per, out = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5]
 
@@ -24,12 +23,7 @@ def size(vs):
 ds = load_dataset(data)
 se = open_session(cat, f"diverse_parts/weights/{cat}")
 rows = {"synth": [], "real": []}
-for k, sh in enumerate(ds.test_shapes[:100]):
-    try:
-        leaf = se.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1,
-                             seed=k, model=psn, retries=0)[0]
-    except AssemblyError:
-        continue
+for k, leaf in seed_set0_leaves(se, ds, psn):
     whole = size([s.verts for s in leaf.parts])
     for s in leaf.parts:
         rows["synth"].append((s.label, k, size([s.verts]), whole, area(s.verts, s.faces),
@@ -41,11 +35,8 @@ for li in np.unique(labs):
     ps = [p for p in np.flatnonzero(labs == li) if int(ds.shape_index[p]) in train]
     for p in rng.permutation(ps)[:per]:
         v, f = ds.part_mesh(int(p))
-        s, t = float(ds.scale[p]), np.asarray(ds.translation[p], np.float64)
         name = ds.label_name(int(p))
-        real = se.as_start(PartMesh(v, f, label=name), s, t)
-        dv, df = pipeline.mesh_latent(se.models, torch.as_tensor(real.latent), 64)
-        dv = pipeline.to_world(dv, s, t, Frame((0, 0, 0), 1.0))
+        dv, df = decoded_at_placement(se, ds, int(p))
         others = [ds.part_mesh(int(q))[0] for q in ds.parts_of_shape(int(ds.shape_index[p]))]
         rows["real"].append((name, int(p), size([dv]), size(others), area(dv, df), size([v])))
 json.dump(rows, open(out, "w"))

@@ -1,12 +1,11 @@
 """Pieces of chair legs: synthesized (seed set 0, grown once) against the PCN's reconstructions
 of real training legs. part_pieces.py PSN N_REAL OUT.json"""
-import sys, json, numpy as np, torch
+import sys, json, numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from weights_tools.dataset import load_dataset
 from weights_tools.evaluate import open_session
-from diverse_parts.engine import pipeline
-from diverse_parts.engine.assembly import AssemblyError, Frame, PartMesh
+from common import decoded_at_placement, seed_set0_leaves
 
 psn, n_real, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 
@@ -25,12 +24,7 @@ def pieces(v, f):
 ds = load_dataset("data/chair")
 se = open_session("chair", "diverse_parts/weights/chair")
 rows = {"synth": [], "real": []}
-for k, sh in enumerate(ds.test_shapes[:100]):
-    try:
-        leaf = se.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1,
-                             seed=k, model=psn, retries=0)[0]
-    except AssemblyError:
-        continue
+for k, leaf in seed_set0_leaves(se, ds, psn):
     for s in leaf.parts:
         if s.label == "legs":
             rows["synth"].append((k, *pieces(s.verts, s.faces), ",".join(leaf.faults())))
@@ -39,10 +33,7 @@ legs = [p for p in np.flatnonzero(np.asarray(ds.label) == ds.meta["labels"].inde
         if int(ds.shape_index[p]) in train]
 for p in np.random.default_rng(0).permutation(legs)[:n_real]:
     v, f = ds.part_mesh(int(p))
-    s, t = float(ds.scale[p]), np.asarray(ds.translation[p], np.float64)
-    real = se.as_start(PartMesh(v, f, label="legs"), s, t)
-    dv, df = pipeline.mesh_latent(se.models, torch.as_tensor(real.latent), 64)
-    rows["real"].append((int(p), *pieces(pipeline.to_world(dv, s, t, Frame((0, 0, 0), 1.0)), df),
+    rows["real"].append((int(p), *pieces(*decoded_at_placement(se, ds, int(p))),
                          ",".join(f"{x:.2f}" for x in pieces(v, f)[0][:6])))
 json.dump(rows, open(out, "w"))
 print("done", len(rows["synth"]), len(rows["real"]))
