@@ -102,17 +102,20 @@ class SynthesizedShape:
         return [p.label for p in self.parts[1:]
                 if left_off(p.scores.get("gap_voxels", 0.0), p.scores.get("detached_pieces", 0))]
 
+    def _unlike(self) -> list[Suggestion]:
+        return [p for p in self.parts[1:] if not p.scores.get("plausible", True)]
+
     def parts_unlike(self) -> list[str]:
         """Labels of the added parts the bundle's part bank found like no real part of their
         label, or smaller than any (a round shows one only when no other candidate passes)."""
-        return [p.label for p in self.parts[1:] if not p.scores.get("plausible", True)]
+        return [p.label for p in self._unlike()]
 
     def faults(self) -> list[str]:
         """What may look wrong, in words ("legs off the rest", "back unlike any real one",
         "legs smaller than any real one")."""
         return ([f"{lb} off the rest" for lb in self.parts_off()]
                 + [f"{p.label} {'smaller than' if p.scores.get('undersized') else 'unlike'} "
-                   f"any real one" for p in self.parts[1:] if not p.scores.get("plausible", True)])
+                   f"any real one" for p in self._unlike()])
 
     def faulty(self) -> bool:
         """A part off the rest or like no real part: what ``synthesize`` grows again."""
