@@ -10,17 +10,22 @@ from diverse_parts.engine import pipeline
 from diverse_parts.engine.assembly import AssemblyError, Frame, PartMesh
 
 
+def grown_once(se, ds, psn: str, k: int):
+    """The evaluation's k-th synthesis of seed set 0, grown as its synthesis section grows it
+    (seed k, as many rounds as the k-th test shape has parts less one, no regrowth); raises
+    AssemblyError where that synthesis stops."""
+    rounds = len(ds.parts_of_shape(int(ds.test_shapes[k]))) - 1
+    return se.synthesize(iterations=rounds, branching=1, seed=k, model=psn, retries=0)[0]
+
+
 def seed_set0_leaves(se, ds, psn: str, n: int = 100):
-    """(k, leaf) for the first ``n`` test shapes, grown once as the evaluation's synthesis
-    section grows them (seed k, as many rounds as the shape has parts less one, no regrowth);
-    a synthesis that stops is skipped."""
-    for k, sh in enumerate(ds.test_shapes[:n]):
+    """(k, leaf) for the first ``n`` test shapes (``grown_once``); a synthesis that stops is
+    skipped."""
+    for k in range(min(n, len(ds.test_shapes))):
         try:
-            leaf = se.synthesize(iterations=len(ds.parts_of_shape(int(sh))) - 1, branching=1,
-                                 seed=k, model=psn, retries=0)[0]
+            yield k, grown_once(se, ds, psn, k)
         except AssemblyError:
             continue
-        yield k, leaf
 
 
 def decoded_at_placement(se, ds, p: int, res: int = 64) -> tuple[np.ndarray, np.ndarray]:
