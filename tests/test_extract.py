@@ -128,3 +128,50 @@ def test_floating_speck_dropped_legs_kept():
     assert np.array_equal(cleaned[:, :, :27], grid[:, :, :27])
     assert drop_small_components(grid, 0.5, 0.0)[1]["components_dropped"] == 0
     assert MIN_COMPONENT_FRACTION == 0.05
+
+
+def star_with_weak_spoke_field(p):
+    # A hub (a post on a disc, well over 20x a foot) and one foot reached by a spoke whose field
+    # dips under the level midway (0.4 there, as the shipped decoders draw a thin spoke), the
+    # way a reconstructed star base loses its feet; plus a speck in empty space.
+    d = np.minimum(_box_sdf(p, (0.0, 0.0, 0.0), (0.04, 0.04, 0.4)),
+                   _box_sdf(p, (0.0, 0.0, -0.38), (0.15, 0.15, 0.02)))
+    foot = _box_sdf(p, (0.4, 0.0, -0.38), (0.025, 0.025, 0.02))
+    strong = soft(np.minimum(d, foot), 0.005)
+    spoke = _box_sdf(p, (0.27, 0.0, -0.38), (0.12, 0.015, 0.015)) < 0
+    speck = soft(_box_sdf(p, (-0.3, 0.3, 0.3), (0.03, 0.03, 0.03)), 0.005)
+    return np.maximum(np.maximum(strong, np.where(spoke, 0.4, 0.0)), speck)
+
+
+def test_weak_ridge_joins_a_foot_and_keeps_it():
+    from diverse_parts.engine.extract import JOIN_FRACTION, join_weak_pieces
+
+    # the coarse cells the spoke runs through, as the voxel reconstruction hints them in the
+    # add-on (a ridge this thin falls between the coarse centres)
+    dense = star_with_weak_spoke_field(voxel_centers(64, (-0.5,) * 3, (0.5,) * 3).reshape(-1, 3))
+    hint = (dense.reshape(16, 4, 16, 4, 16, 4) > 0.25).any(axis=(1, 3, 5))
+    values, _ = evaluate_coarse_to_fine(star_with_weak_spoke_field, 64, hint=hint)
+    joined, stats = join_weak_pieces(values, 0.5)
+    # the foot is joined; the speck, which no ridge reaches, is not
+    assert stats["pieces_joined"] == 1 and stats["voxels_bridged"] > 0
+    raised = joined != values
+    assert (joined >= values).all() and (values[raised] > JOIN_FRACTION * 0.5).all()
+    assert (values[raised] <= 0.5).all() and (joined[raised] > 0.5).all()
+    # the bridge lies on the spoke, between the hub's disc (x <= 0.15) and the foot (x >= 0.375)
+    centres = voxel_centers(64, (-0.5,) * 3, (0.5,) * 3)[raised]
+    assert (centres[:, 0] > 0.1).all() and (centres[:, 0] < 0.42).all()
+    assert (np.abs(centres[:, 1]) < 0.05).all() and (np.abs(centres[:, 2] + 0.38) < 0.05).all()
+
+    verts, faces, stats = extract_part_mesh(star_with_weak_spoke_field, 64, hint=hint)
+    n, _ = mesh_components(verts, faces)
+    assert n == 1 and is_watertight(faces)  # hub and foot in one piece, the speck dropped
+    assert stats["pieces_joined"] == 1 and stats["components_dropped"] == 1
+    assert verts[:, 0].max() > 0.41  # the foot's far side
+    plain_v, plain_f, plain = extract_part_mesh(star_with_weak_spoke_field, 64, hint=hint,
+                                                join_fraction=None)
+    assert plain["components_dropped"] == 2 and plain_v[:, 0].max() < 0.2  # the foot dropped
+
+    # nothing to join leaves the grid as it is
+    single = np.zeros((16,) * 3, np.float32)
+    single[4:8, 4:8, 4:8] = 1.0
+    assert join_weak_pieces(single)[0] is single

@@ -6,7 +6,9 @@ around the coarse surface and fills the rest from the coarse values, which are f
 iso-level there. Occupied components much smaller than the part's largest one (floating blobs
 the decoder leaves around a chair back, detached bits near a tail) are dropped, and the result is
 meshed by marching cubes over the whole fine grid, so the mesh is closed even where the part
-touches the box.
+touches the box. Before that, pieces the field joins to a larger one by a weak ridge (a star
+base's feet beyond a spoke that dips under the level) are joined to it, so that the size rule
+does not drop them.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 from scipy import ndimage
+from skimage.graph import MCP
 
 from .meshing import grid_to_mesh
 from .voxelize import voxel_centers
@@ -32,6 +35,13 @@ COARSE = 16  # the first grid read
 # above 5 % of the biggest one, while the decoder's stray blobs are far below it.
 MIN_COMPONENT_FRACTION = 0.05
 _CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
+
+# The decoders' fields draw a thin spoke as a ridge that can dip under the level midway, so a
+# star base comes out as a hub and five feet, each foot under 5 % of the hub and dropped: 16 of
+# 150 real training chair legs, reconstructed, lost their feet that way (docs/RESULTS.md,
+# session 51). Pieces the field joins above this fraction of the level (the share the coarse
+# pass already refines as uncertain) are bridged to their group's largest piece first.
+JOIN_FRACTION = 0.5
 
 
 def evaluate_coarse_to_fine(field: FieldFn, resolution: int = 64, coarse: int = COARSE,
@@ -121,14 +131,63 @@ def drop_small_components(values: np.ndarray, level: float = 0.5,
     return out, stats
 
 
+def join_weak_pieces(values: np.ndarray, level: float = 0.5,
+                     join_fraction: float = JOIN_FRACTION) -> tuple[np.ndarray, dict]:
+    """``values`` with a bridge from each occupied piece to the largest piece of its weak
+    group: the 26-connected set of voxels above ``join_fraction * level`` holding both.
+
+    The bridge is the cheapest 26-connected path through the group (a voxel costs
+    ``1 - value``, so it follows the field's ridge), thickened by one voxel within the group and
+    raised just over the level. Pieces no weak ridge reaches (a speck in empty space) are left
+    as they are, for ``drop_small_components``. Returns (a new array, or ``values`` itself when
+    nothing is joined; stats with the pieces joined and the voxels raised)."""
+    inside = values > level
+    pieces, n = ndimage.label(inside, structure=_CONNECTIVITY_26)
+    stats = {"pieces_joined": 0, "voxels_bridged": 0}
+    if n <= 1:
+        return values, stats
+    weak = values > join_fraction * level
+    groups, _ = ndimage.label(weak, structure=_CONNECTIVITY_26)
+    ids = np.arange(1, n + 1)
+    group_of = np.asarray(ndimage.maximum(groups, pieces, ids), dtype=np.int64)
+    sizes = np.bincount(pieces.ravel(), minlength=n + 1)[1:]
+    largest = {}
+    for piece, group in zip(ids, group_of):
+        if group not in largest or sizes[piece - 1] > sizes[largest[group] - 1]:
+            largest[group] = piece
+    joined = [int(p) for p, g in zip(ids, group_of) if largest[g] != p]
+    if not joined:
+        return values, stats
+    # one search from every group's largest piece; the groups are apart (infinite cost between)
+    costs = np.where(weak, 1.05 - np.clip(values, 0.0, 1.0), np.inf)
+    mcp = MCP(costs, fully_connected=True)
+    cumulative, _ = mcp.find_costs(np.argwhere(np.isin(pieces, list(largest.values()))))
+    path = np.zeros_like(inside)
+    for piece in joined:
+        vox = np.argwhere(pieces == piece)
+        end = vox[int(np.argmin(cumulative[tuple(vox.T)]))]
+        path[tuple(np.asarray(mcp.traceback(tuple(end))).T)] = True
+    bridge = ndimage.binary_dilation(path, _CONNECTIVITY_26) & weak & ~inside
+    out = values.copy()
+    # just over the level, so the bridge is as thin as the ridge it follows allows
+    out[bridge] = level + 0.2 * (1.0 - level)
+    stats.update(pieces_joined=len(joined), voxels_bridged=int(bridge.sum()))
+    return out, stats
+
+
 def extract_part_mesh(field: FieldFn, resolution: int = 64, coarse: int = COARSE,
                       level: float = 0.5, hint: np.ndarray | None = None,
-                      min_component_fraction: float = MIN_COMPONENT_FRACTION
+                      min_component_fraction: float = MIN_COMPONENT_FRACTION,
+                      join_fraction: float | None = JOIN_FRACTION
                       ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Closed mesh (verts in the part frame, faces) of ``field > level``, coarse to fine,
+    """Closed mesh (verts in the part frame, faces) of ``field > level``, coarse to fine, its
+    pieces joined where a weak ridge links them (``join_weak_pieces``; None: not joined), then
     without the components smaller than ``min_component_fraction`` of the largest (0: keep
     all)."""
     values, stats = evaluate_coarse_to_fine(field, resolution, coarse, level, hint=hint)
+    if join_fraction is not None:
+        values, joins = join_weak_pieces(values, level, join_fraction)
+        stats.update(joins)
     values, cleanup = drop_small_components(values, level, min_component_fraction)
     stats.update(cleanup)
     verts, faces = grid_to_mesh(values, _BOX_LO, _BOX_HI, level=level)
