@@ -37,8 +37,8 @@ MIN_COMPONENT_FRACTION = 0.05
 _CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
 
 # The decoders' fields draw a thin spoke as a ridge that can dip under the level midway, so a
-# star base comes out as a hub and five feet, each foot under 5 % of the hub and dropped: 16 of
-# 150 real training chair legs, reconstructed, lost their feet that way (docs/RESULTS.md,
+# star base comes out as a hub and five feet, each foot under 5 % of the hub and dropped: 9 of
+# 150 real training chair legs, reconstructed, lost a foot or more that way (docs/RESULTS.md,
 # session 51). Pieces the field joins above this fraction of the level (the share the coarse
 # pass already refines as uncertain) are bridged to their group's largest piece first.
 JOIN_FRACTION = 0.5
@@ -158,19 +158,27 @@ def join_weak_pieces(values: np.ndarray, level: float = 0.5,
     joined = [int(p) for p, g in zip(ids, group_of) if largest[g] != p]
     if not joined:
         return values, stats
-    # one search from every group's largest piece; the groups are apart (infinite cost between)
-    costs = np.where(weak, 1.05 - np.clip(values, 0.0, 1.0), np.inf)
+    # One search from every group's largest piece (the groups are apart: infinite cost between),
+    # inside the box of the groups that have pieces to join, plus the dilation's voxel: the
+    # path never leaves its group, and most rounds' parts join nothing or a small part of it.
+    needed = np.unique(group_of[np.asarray(joined) - 1])
+    need = np.isin(groups, needed)
+    where = np.argwhere(need)
+    box = tuple(slice(a, b) for a, b in zip(np.maximum(where.min(0) - 1, 0), where.max(0) + 2))
+    sub_values, sub_pieces, sub_weak = values[box], pieces[box], weak[box] & need[box]
+    costs = np.where(sub_weak, 1.05 - np.clip(sub_values, 0.0, 1.0), np.inf)
     mcp = MCP(costs, fully_connected=True)
-    cumulative, _ = mcp.find_costs(np.argwhere(np.isin(pieces, list(largest.values()))))
-    path = np.zeros_like(inside)
+    cumulative, _ = mcp.find_costs(np.argwhere(np.isin(sub_pieces,
+                                                       [largest[g] for g in needed])))
+    path = np.zeros(costs.shape, dtype=bool)
     for piece in joined:
-        vox = np.argwhere(pieces == piece)
+        vox = np.argwhere(sub_pieces == piece)
         end = vox[int(np.argmin(cumulative[tuple(vox.T)]))]
         path[tuple(np.asarray(mcp.traceback(tuple(end))).T)] = True
-    bridge = ndimage.binary_dilation(path, _CONNECTIVITY_26) & weak & ~inside
+    bridge = ndimage.binary_dilation(path, _CONNECTIVITY_26) & sub_weak & ~inside[box]
     out = values.copy()
     # just over the level, so the bridge is as thin as the ridge it follows allows
-    out[bridge] = level + 0.2 * (1.0 - level)
+    out[box][bridge] = level + 0.2 * (1.0 - level)
     stats.update(pieces_joined=len(joined), voxels_bridged=int(bridge.sum()))
     return out, stats
 
