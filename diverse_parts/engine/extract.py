@@ -137,8 +137,8 @@ def join_weak_pieces(values: np.ndarray, level: float = 0.5,
     group: the 26-connected set of voxels above ``join_fraction * level`` holding both.
 
     The bridge is the cheapest 26-connected path through the group (a voxel costs
-    ``1 - value``, so it follows the field's ridge), thickened by one voxel within the group and
-    raised just over the level. Pieces no weak ridge reaches (a speck in empty space) are left
+    ``1.05 - value``: it follows the field's ridge, and no step is free, so it is also short),
+    thickened by one voxel within the group and raised just over the level. Pieces no weak ridge reaches (a speck in empty space) are left
     as they are, for ``drop_small_components``. Returns (a new array, or ``values`` itself when
     nothing is joined; stats with the pieces joined and the voxels raised)."""
     inside = values > level
@@ -158,9 +158,9 @@ def join_weak_pieces(values: np.ndarray, level: float = 0.5,
     joined = [int(p) for p, g in zip(ids, group_of) if largest[g] != p]
     if not joined:
         return values, stats
-    # One search from every group's largest piece (the groups are apart: infinite cost between),
-    # inside the box of the groups that have pieces to join, plus the dilation's voxel: the
-    # path never leaves its group, and most rounds' parts join nothing or a small part of it.
+    # One search from the largest piece of every group with pieces to join (the groups are
+    # apart: infinite cost between), inside those groups' box one voxel wider (the dilation's):
+    # a path never leaves its group.
     needed = np.unique(group_of[np.asarray(joined) - 1])
     need = np.isin(groups, needed)
     where = np.argwhere(need)
