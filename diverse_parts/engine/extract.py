@@ -149,7 +149,12 @@ def join_weak_pieces(values: np.ndarray, level: float = 0.5,
     weak = values > join_fraction * level
     groups, _ = ndimage.label(weak, structure=_CONNECTIVITY_26)
     ids = np.arange(1, n + 1)
-    group_of = np.asarray(ndimage.maximum(groups, pieces, ids), dtype=np.int64)
+    # each piece lies in one group: any of its voxels names it (a scatter, where
+    # ndimage.maximum sorted the whole grid: half the join's time)
+    occupied = np.flatnonzero(inside)
+    group_of = np.zeros(n + 1, dtype=np.int64)
+    group_of[pieces.ravel()[occupied]] = groups.ravel()[occupied]
+    group_of = group_of[1:]
     sizes = np.bincount(pieces.ravel(), minlength=n + 1)[1:]
     largest = {}
     for piece, group in zip(ids, group_of):
