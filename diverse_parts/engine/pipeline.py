@@ -28,7 +28,7 @@ import torch
 from . import frames
 from .assembly import Assembly, AssemblyError, Frame, PartMesh
 from .contact import ContactField, left_off, snap
-from .extract import COARSE, extract_part_mesh
+from .extract import COARSE, JOIN_FRACTION, extract_part_mesh
 from .meshing import MeshingError
 from .models.part_bank import mesh_extent
 from .models.pcn import prepare_volume
@@ -382,9 +382,11 @@ def reconstruction_hint(vox: torch.Tensor, coarse: int = COARSE) -> np.ndarray:
 
 @torch.no_grad()
 def mesh_latent(models: Models, z: torch.Tensor, resolution: int,
-                vox: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
+                vox: torch.Tensor | None = None, join_fraction: float | None = JOIN_FRACTION
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Mesh of one latent in the part frame; ``vox [1,1,32,32,32]``: its voxel reconstruction
-    when the caller already has it."""
+    when the caller already has it; ``join_fraction``: ``extract_part_mesh``'s (None: pieces
+    not joined, as before session 51)."""
     terms = models.decoder.latent_terms(z[None])
     if vox is None:
         vox = torch.sigmoid(models.autoencoder.decode(z[None]))  # the PCN's 32^3 reconstruction
@@ -396,7 +398,8 @@ def mesh_latent(models: Models, z: torch.Tensor, resolution: int,
         pts = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32))[None]
         return torch.sigmoid(models.decoder.forward_terms(pts, terms, prior=prior))[0].numpy()
 
-    verts, faces, _ = extract_part_mesh(field, resolution=resolution, hint=hint)
+    verts, faces, _ = extract_part_mesh(field, resolution=resolution, hint=hint,
+                                        join_fraction=join_fraction)
     return verts, faces
 
 

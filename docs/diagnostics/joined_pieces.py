@@ -10,7 +10,7 @@ from weights_tools.dataset import load_dataset
 from weights_tools.evaluate import open_session
 from diverse_parts.engine import pipeline
 from diverse_parts.engine.assembly import PartMesh
-from diverse_parts.engine.extract import extract_part_mesh
+from diverse_parts.engine.extract import JOIN_FRACTION
 from common import seed_set0_leaves
 
 cat, data, psn, label, n_real = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])
@@ -19,19 +19,11 @@ se = open_session(cat, f"diverse_parts/weights/{cat}")
 m = se.models
 
 
-@torch.no_grad()
 def boxes(z) -> tuple[np.ndarray, np.ndarray]:
-    """The part-frame mesh box sides without and with the join (pipeline.mesh_latent's field)."""
-    z = torch.as_tensor(z, dtype=torch.float32)
-    vox = torch.sigmoid(m.autoencoder.decode(z[None]))
-    terms, prior = m.decoder.latent_terms(z[None]), m.decoder.prior_volume(vox)
-
-    def field(p):
-        pts = torch.from_numpy(np.ascontiguousarray(p, dtype=np.float32))[None]
-        return torch.sigmoid(m.decoder.forward_terms(pts, terms, prior=prior))[0].numpy()
+    """The part-frame mesh box sides without and with the join."""
     out = []
-    for join in (None, 0.5):
-        v, _, _ = extract_part_mesh(field, 64, hint=pipeline.reconstruction_hint(vox),
+    for join in (None, JOIN_FRACTION):
+        v, _ = pipeline.mesh_latent(m, torch.as_tensor(z, dtype=torch.float32), 64,
                                     join_fraction=join)
         out.append(v.max(0) - v.min(0))
     return out[0], out[1]

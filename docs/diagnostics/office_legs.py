@@ -14,7 +14,7 @@ types, _ = dataset_types(ds); idx = type_index(m, ds, types)
 def vox_w(z):
     with torch.no_grad():
         v = torch.sigmoid(m.autoencoder.decode(torch.as_tensor(z, dtype=torch.float32)[None]))[0, 0].numpy()
-    a = np.argwhere(v > 0.5); return (a.max(0) - a.min(0) + 1) / 32.0
+    a = np.argwhere(v > 0.5); return (a.max(0) - a.min(0) + 1) / v.shape[0]
 rows = []
 for k, leaf in seed_set0_leaves(se, ds, psn):
     allv = np.concatenate([p.verts for p in leaf.parts]); box = allv.max(0) - allv.min(0)
