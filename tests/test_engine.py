@@ -177,16 +177,17 @@ def test_initial_parts_like_no_real_part_are_drawn_again_with_the_priors_redraw(
 
 
 def test_a_shape_left_with_a_part_off_is_grown_again(session):
-    """The 47th chair of a seed-0 batch (cIMLE, trained with h = 16; found by searching the
-    batch's seeds, as the shipped model grows few such chairs): its first growth leaves the arms
-    off the rest (like a real part since its samples are sharpened, session 31). Synthesis grows the shape again from a derived seed and hands back a whole
-    chair; asked for no retries, it hands back the broken one."""
+    """The 98th chair of a seed-0 batch (cIMLE with its legs pulled 0.75 of the way to real
+    ones; found by searching the batch's seeds, as the shipped model grows few such chairs):
+    its first growth leaves the legs off the rest, and its arms smaller than any real arms.
+    Synthesis grows the shape again from a derived seed and hands back a whole chair; asked for
+    no retries, it hands back the broken one."""
     from diverse_parts.api import shape_seed
 
-    seed = shape_seed(0, 46)
+    seed = shape_seed(0, 97)
     broken = session.synthesize(iterations=3, seed=seed, model="cimle", retries=0)[0]
-    assert broken.attempt == 0 and broken.parts_off() == ["arms"]
-    assert broken.faults() == ["arms off the rest"]
+    assert broken.attempt == 0 and broken.parts_off() == ["legs"]
+    assert broken.faults() == ["legs off the rest", "arms smaller than any real one"]
     whole = session.synthesize(iterations=3, seed=seed, model="cimle")[0]
     assert whole.attempt >= 1 and whole.parts_off() == [] and whole.faults() == []
     assert {p.label for p in whole.parts} >= {"seat", "back", "legs"}
@@ -362,7 +363,8 @@ def test_candidates_are_sharpened_by_the_psns_factor(session):
     cond = pipeline.condition_on(models, Assembly([seat()]))
     psn = models.psns["cimle"]
     raw = psn.sample(cond.y, 32, torch.Generator().manual_seed(0))[0].clamp(0, 1)
-    old = psn.config.sharpen
+    old, old_pull = psn.config.sharpen, psn.config.bank_pull_by_label
+    psn.config.bank_pull_by_label = {}  # the shipped chair cIMLE pulls its legs; sharpen alone
     try:
         for k in (1.0, 2.5):
             psn.config.sharpen = k
@@ -371,7 +373,7 @@ def test_candidates_are_sharpened_by_the_psns_factor(session):
         mid = lambda x: float(((x > 0.1) & (x < 0.9)).float().mean())  # noqa: E731
         assert mid(z) < mid(raw)
     finally:
-        psn.config.sharpen = old
+        psn.config.sharpen, psn.config.bank_pull_by_label = old, old_pull
 
 
 def test_candidates_move_towards_the_nearest_real_part_by_the_bank_pull(session):
