@@ -138,9 +138,10 @@ def join_weak_pieces(values: np.ndarray, level: float = 0.5,
 
     The bridge is the cheapest 26-connected path through the group (a voxel costs
     ``1.05 - value``: it follows the field's ridge, and no step is free, so it is also short),
-    thickened by one voxel within the group and raised just over the level. Pieces no weak ridge reaches (a speck in empty space) are left
-    as they are, for ``drop_small_components``. Returns (a new array, or ``values`` itself when
-    nothing is joined; stats with the pieces joined and the voxels raised)."""
+    thickened by one voxel within the group and raised just over the level. Pieces no weak
+    ridge reaches (a speck in empty space) are left as they are, for ``drop_small_components``.
+    Returns (a new array, or ``values`` itself when nothing is joined; stats with the pieces
+    joined and the voxels raised)."""
     inside = values > level
     pieces, n = ndimage.label(inside, structure=_CONNECTIVITY_26)
     stats = {"pieces_joined": 0, "voxels_bridged": 0}
