@@ -137,11 +137,12 @@ def test_retrieval_synthesis_and_training_set_scores(ds):
 
 
 SMALL_AE = B.ShapeAEConfig(channels=(4, 8, 16, 16), latent_dim=8, noise_dim=16, gan_hidden=64)
+SMALL_BUDGET = B.ShapeAEBudget(epochs=6, gan_steps=60)
 
 
 @pytest.fixture(scope="module")
 def shape_ae(ds):
-    return B.train_shape_ae(ds, seconds=1.5, cfg=SMALL_AE, log=lambda m: None)
+    return B.train_shape_ae(ds, SMALL_BUDGET, cfg=SMALL_AE, log=lambda m: None)
 
 
 def test_keep_spread_keeps_one_of_each_near_duplicate_and_failures_only_when_short():
@@ -217,7 +218,8 @@ def test_parts_off_counts_shapes_and_labels_left_off():
 
 def test_shape_ae_baseline_roundtrip(ds, shape_ae, tmp_path):
     model, info = shape_ae
-    assert info["epochs"] >= 1 and info["gan_steps"] >= 1
+    assert (info["epochs"], info["gan_steps"]) == (6, 60) and info["budget"] == {
+        "epochs": 6, "gan_steps": 60}
     assert info["gan_critic_steps"] == info["gan_n_critic"] * info["gan_steps"]
     assert info["ae_seconds"] > 0 and info["gan_seconds"] > 0
     assert "WGAN-GP" in info["latent_model"] and "gaussian" not in info["latent_model"].lower()
@@ -266,8 +268,7 @@ def latent_chamfer(gan, z, n=256, seed=5):
 
 
 def test_latent_gan_moves_toward_training_latents():
-    # Seeded latents (three clusters in the AE's (0, 1) range), not a time-budgeted AE's: what
-    # a loaded machine trains in 1.5 s would change the target and the outcome.
+    # Seeded latents (three clusters in the AE's (0, 1) range), not a trained AE's.
     g0 = torch.Generator().manual_seed(3)
     centres = torch.rand(3, SMALL_AE.latent_dim, generator=g0) * 0.6 + 0.2
     z = (centres[torch.arange(240) % 3]
@@ -276,10 +277,7 @@ def test_latent_gan_moves_toward_training_latents():
     gan = B.LatentGAN(SMALL_AE.latent_dim, SMALL_AE.noise_dim, SMALL_AE.gan_hidden)
     gan.set_range(z)
     before = latent_chamfer(gan, z)
-    # no time budget: the step count, not the machine's load, decides (a loaded CI box took
-    # 60 s for 31 steps)
-    info = B.train_latent_gan(gan, z, seconds=float("inf"), seed=0, max_steps=100,
-                              log=lambda m: None)
+    info = B.train_latent_gan(gan, z, 100, seed=0, log=lambda m: None)
     after = latent_chamfer(gan, z)
     assert info["gan_steps"] == 100 and info["gan_critic_steps"] == 500
     assert after < 0.8 * before, (before, after)
@@ -438,7 +436,7 @@ def test_cli_on_three_shapes(tmp_path):
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out), "--n", "3", "--psn", "cimle", "--psn", "cgan",
                  "--sections", "diversity,synthesis,placement,models",
-                 "--retrieval-pairs-per-shape", "2", "--baseline-seconds", "5", "--workers", "2",
+                 "--retrieval-pairs-per-shape", "2", "--baseline-epochs", "8", "--baseline-gan-steps", "40", "--workers", "2",
                  "--train-baselines", "--baseline-dir", str(tmp_path / "baselines"),
                  "--synthesis-retries", "1", "--synthesis-choose", "2"])
     assert rc == 0
@@ -491,17 +489,19 @@ def test_cli_on_three_shapes(tmp_path):
     assert r["details"]["synthesis"]["imnet_baseline"]["trained_in_this_run"] is True
     # the baseline is trained once per dataset and budget, then reused; another budget retrains
     ds3 = load_dataset(data)
-    _, info, trained = E.get_shape_ae(ds3, "chair", False, 5.0, tmp_path / "baselines")
+    _, info, trained = E.get_shape_ae(ds3, "chair", False, B.ShapeAEBudget(8, 40),
+                                      tmp_path / "baselines")
     assert not trained and info["dataset_hash"] == ds3.meta["hash"]
-    _, info, trained = E.get_shape_ae(ds3, "chair", False, 1.0, tmp_path / "baselines")
-    assert trained and info["budget_seconds"] == 1.0 and info["budget_clock"] == B.BUDGET_CLOCK
+    _, info, trained = E.get_shape_ae(ds3, "chair", False, B.ShapeAEBudget(2, 40),
+                                      tmp_path / "baselines")
+    assert trained and info["budget"] == {"epochs": 2, "gan_steps": 40} and info["epochs"] == 2
     # one process or two: every round's seed is its shape's rank, so the figures are the same;
     # a second seed set plays other rounds and leaves the main table as it was
     out1 = tmp_path / "one.json"
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out1), "--n", "3", "--psn", "cimle", "--workers", "1",
                  "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
-                 "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines"),
+                 "--baseline-epochs", "8", "--baseline-gan-steps", "40", "--baseline-dir", str(tmp_path / "baselines"),
                  "--synthesis-seeds", "2", "--merge-into", str(out), "--synthesis-retries", "1",
                  "--synthesis-choose", "2", "--save-shapes", str(tmp_path / "shapes.npz")])
     assert rc == 0
@@ -584,7 +584,7 @@ def test_cli_on_three_shapes(tmp_path):
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out2), "--n", "3", "--psn", "none", "--workers", "2",
                  "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
-                 "--baseline-seconds", "5", "--baseline-dir", str(tmp_path / "baselines"),
+                 "--baseline-epochs", "8", "--baseline-gan-steps", "40", "--baseline-dir", str(tmp_path / "baselines"),
                  "--synthesis-pool", "2"])
     assert rc == 0
     r2 = json.loads(out2.read_text())
@@ -692,23 +692,40 @@ def test_label_order_is_read_off_the_training_split(ds):
     assert label_above(ds, min_shapes=n + 1) == {}
 
 
-def test_the_baseline_budget_counts_cpu_time_not_waiting(ds):
-    """A loaded machine must not shorten the whole-shape baseline's training: its budget clock
-    stands still while the process waits, and runs while it computes; training runs on one
-    torch thread (no spinning threads on the clock) and gives the caller's threads back."""
-    import time
+def test_the_baseline_budget_is_work_so_a_loaded_machine_trains_the_same_model(ds):
+    """The whole-shape baseline trains for a fixed number of epochs and generator steps on one
+    torch thread: a machine busy with other work (here: the caller on two threads, and a
+    thread keeping a core busy meanwhile) trains the same weights bit for bit, and the
+    caller's thread count is given back. A CPU-seconds budget had given the same data 83 or
+    161 epochs by the machine (sessions 43, 50). The CPU time it took is recorded."""
+    import threading
 
     with B.torch_threads(2):
-        _, info = B.train_shape_ae(ds, seconds=0.5, cfg=SMALL_AE, log=lambda m: None)
-        assert torch.get_num_threads() == 2 and info["budget_clock"] == B.BUDGET_CLOCK
-    assert info["gan_cpu_seconds"] >= 0.5 * 0.3
+        a, info = B.train_shape_ae(ds, B.ShapeAEBudget(3, 20), cfg=SMALL_AE, log=lambda m: None)
+        assert torch.get_num_threads() == 2
+    assert (info["epochs"], info["gan_steps"], info["gan_critic_steps"]) == (3, 20, 100)
+    assert info["ae_cpu_seconds"] > 0 and info["gan_cpu_seconds"] > 0
+    stop = threading.Event()
+    busy = threading.Thread(target=lambda: [sum(range(10_000)) for _ in iter(stop.is_set, True)])
+    busy.start()
+    try:
+        b, _ = B.train_shape_ae(ds, B.ShapeAEBudget(3, 20), cfg=SMALL_AE, log=lambda m: None)
+    finally:
+        stop.set()
+        busy.join()
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+    c, _ = B.train_shape_ae(ds, B.ShapeAEBudget(3, 21), cfg=SMALL_AE, log=lambda m: None)
+    assert not torch.equal(a.gan.generator[0].weight, c.gan.generator[0].weight)
+    for bad in ((0, 5), (3, 0), (2.5, 5), (True, 5)):
+        with pytest.raises(ValueError):
+            B.ShapeAEBudget(*bad)
 
-    c0, w0 = B.cpu_clock(), time.perf_counter()
-    time.sleep(0.3)
-    assert time.perf_counter() - w0 >= 0.3 and B.cpu_clock() - c0 < 0.1
-    c0 = B.cpu_clock()
-    x = sum(i * i for i in range(3_000_000))  # pure Python: one thread busy
-    assert x > 0 and B.cpu_clock() - c0 > 0.0
+
+def test_cli_refuses_a_baseline_budget_of_no_work(capsys):
+    rc = E.main(["--category", "chair", "--weights", str(WEIGHTS), "--data", "nowhere",
+                 "--baseline-epochs", "0"])
+    assert rc == 2 and "epochs must be a positive whole number" in capsys.readouterr().err
 
 
 def test_synthesis_can_start_from_a_real_training_part(ds):

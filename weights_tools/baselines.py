@@ -9,8 +9,9 @@
     whole shapes (union of the placed part grids, 2x2x2-pooled; a conv decoder, not IM-NET's
     implicit decoder) plus a latent GAN (``LatentGAN``, as IM-NET / Achlioptas et al.'s l-GAN):
     MLP generator and critic trained with WGAN-GP on the frozen AE's training-set latents, after
-    the AE, within the same CPU budget (``cpu_clock``). Samples are generated latents, decoded
-    and meshed by marching cubes.
+    the AE. Its budget is fixed work (``ShapeAEBudget``: AE epochs, then generator steps), so
+    every machine trains the same model; the CPU time it took is recorded beside it. Samples are
+    generated latents, decoded and meshed by marching cubes.
 (c) The training set itself is a reference row (no code here: evaluate samples training shapes).
 
 Baseline weights are cached under ``runs/<category>/baselines/`` as safetensors + a JSON record
@@ -163,15 +164,28 @@ class LatentGAN(nn.Module):
         return self.center + self.halfwidth * self.generate(noise)
 
 
-# What a baseline's time budget counts: CPU seconds of the one core it trains on (one torch
-# thread, so no thread spins while waiting and CPU time is work done). A wall-clock budget
-# gave one guitar baseline 11 epochs beside training runs where free cores gave 34; CPU time
-# over two threads still lost a third of its epochs to threads spinning for a busy core.
-BUDGET_CLOCK = "process CPU time, one torch thread"
+@dataclass(frozen=True)
+class ShapeAEBudget:
+    """The whole-shape baseline's training budget, as work rather than time. A budget of CPU
+    seconds still moved with the machine: 360 s bought 145-161 AE epochs on one session's cores
+    and 83-86 on another's (sessions 43 and 50), and the baseline's COV with them (airplane 40
+    against 19). The defaults are the better-trained of those runs: what 360 s of one free core
+    bought (about 250 s of AE epochs, then 110 s of generator steps)."""
+    epochs: int = 150
+    gan_steps: int = 5000
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "gan_steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive whole number, not {v!r}")
+
+    def describe(self) -> str:
+        return f"{self.epochs} AE epochs, {self.gan_steps} generator steps"
 
 
 def cpu_clock() -> float:
-    """Seconds on ``BUDGET_CLOCK``."""
+    """CPU seconds of this process: what a training step cost, whatever else the machine ran."""
     return time.process_time()
 
 
@@ -186,13 +200,13 @@ def torch_threads(n: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int = 0,
+def train_latent_gan(gan: LatentGAN, z: torch.Tensor, steps: int, seed: int = 0,
                      batch: int = 64, lr: float = 5e-4, n_critic: int = 5, gp_weight: float = 10.0,
-                     max_steps: int | None = None, log=print) -> dict:
-    """WGAN-GP (Gulrajani et al.) on the latents ``z`` (fixed: the AE is frozen) for a CPU
-    budget (``cpu_clock`` seconds), and at most ``max_steps`` generator steps if given; at least
-    one generator step. Real batches are drawn with replacement, so a dataset smaller than
-    ``batch`` is fine. Sets ``gan``'s range from ``z`` first."""
+                     log=print) -> dict:
+    """WGAN-GP (Gulrajani et al.) on the latents ``z`` (fixed: the AE is frozen) for ``steps``
+    generator steps (at least one), ``n_critic`` critic steps before each. Real batches are drawn
+    with replacement, so a dataset smaller than ``batch`` is fine. Sets ``gan``'s range from
+    ``z`` first."""
     gan.set_range(z)
     real_all = gan.normalise(z.detach())
     gen = torch.Generator().manual_seed(seed + 1)
@@ -210,10 +224,9 @@ def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int 
         w = gan.critic(real).mean() - gan.critic(fake).mean()
         return -w + gp_weight * ((grad.norm(dim=1) - 1) ** 2).mean(), w
 
-    t0, c0, steps, critic_steps = time.perf_counter(), cpu_clock(), 0, 0
+    t0, c0, done, critic_steps = time.perf_counter(), cpu_clock(), 0, 0
     first = last = w_est = float("nan")
-    while steps == 0 or (cpu_clock() - c0 < seconds
-                         and (max_steps is None or steps < max_steps)):
+    while done < max(1, steps):
         for _ in range(n_critic):
             lc, w = critic_loss()
             opt_c.zero_grad()
@@ -231,13 +244,13 @@ def train_latent_gan(gan: LatentGAN, z: torch.Tensor, seconds: float, seed: int 
         opt_g.step()
         for p in gan.critic.parameters():
             p.requires_grad_(True)
-        steps += 1
-        if steps % 500 == 0:
-            log(f"latent GAN step {steps}: critic loss {last:.4f}, W estimate {w_est:.4f} "
+        done += 1
+        if done % 500 == 0:
+            log(f"latent GAN step {done}: critic loss {last:.4f}, W estimate {w_est:.4f} "
                 f"({time.perf_counter() - t0:.0f} s)")
     gan.eval()
     return {"gan_lr": lr, "gan_batch": batch, "gan_n_critic": n_critic, "gan_gp_weight": gp_weight,
-            "gan_steps": steps, "gan_critic_steps": critic_steps,
+            "gan_steps": done, "gan_critic_steps": critic_steps,
             "gan_seconds": time.perf_counter() - t0, "gan_cpu_seconds": cpu_clock() - c0,
             "gan_critic_loss_first": first,
             "gan_critic_loss_last": last, "gan_wasserstein_estimate": w_est}
@@ -291,12 +304,15 @@ def shape_volumes(dataset, shapes: np.ndarray, res: int = 32) -> torch.Tensor:
 
 
 @torch_threads(1)
-def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: float = 1e-3,
-                   cfg: ShapeAEConfig | None = None, gan_fraction: float = 0.3, log=print
+def train_shape_ae(dataset, budget: ShapeAEBudget | None = None, seed: int = 0, batch: int = 32,
+                   lr: float = 1e-3, cfg: ShapeAEConfig | None = None, log=print
                    ) -> tuple[ShapeAE, dict]:
-    """Train the AE for ``(1 - gan_fraction) * seconds`` (whole epochs, at least one), then the
-    latent GAN on the frozen AE's training latents for ``gan_fraction * seconds`` (at least one
-    generator step); seconds on ``cpu_clock``, with torch on one thread meanwhile."""
+    """Train the AE for ``budget.epochs`` epochs, then the latent GAN on the frozen AE's
+    training latents for ``budget.gan_steps`` generator steps. torch runs on one thread
+    meanwhile: its CPU kernels round differently by thread count, so one thread keeps the
+    trained model independent of the cores and of the load (the record keeps the CPU seconds
+    it took)."""
+    budget = budget or ShapeAEBudget()
     torch.manual_seed(seed)
     model = ShapeAE(cfg)
     vols = shape_volumes(dataset, dataset.train_shapes, model.cfg.res)
@@ -306,7 +322,7 @@ def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: 
     t_all = t0 = time.perf_counter()
     c0 = cpu_clock()
     epochs, loss = 0, float("nan")
-    while epochs == 0 or cpu_clock() - c0 < (1 - gan_fraction) * seconds:
+    while epochs < budget.epochs:
         perm = torch.randperm(len(vols), generator=gen)
         total = 0.0
         for i in range(0, len(vols), batch):
@@ -326,10 +342,10 @@ def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: 
         recon = torch.sigmoid(model.decode(z[:128])) >= 0.5
         tgt = vols[:128] >= 0.5
         iou = ((recon & tgt).flatten(1).sum(1) / (recon | tgt).flatten(1).sum(1).clamp(min=1))
-    ae_seconds = time.perf_counter() - t0
+    ae_seconds, ae_cpu_seconds = time.perf_counter() - t0, cpu_clock() - c0
     for p in ae_params:
         p.requires_grad_(False)
-    gan_info = train_latent_gan(model.gan, z, gan_fraction * seconds, seed=seed, log=log)
+    gan_info = train_latent_gan(model.gan, z, budget.gan_steps, seed=seed, log=log)
     for p in ae_params:
         p.requires_grad_(True)
     model.eval()
@@ -340,8 +356,8 @@ def train_shape_ae(dataset, seconds: float, seed: int = 0, batch: int = 32, lr: 
         f"latents: MLP generator {c.noise_dim}-d noise -> {c.gan_hidden} -> {c.gan_hidden} -> "
         f"{c.latent_dim} (tanh, scaled to the latents' per-dim range), MLP critic "
         f"{c.latent_dim} -> {c.gan_hidden} -> {c.gan_hidden} -> 1")
-    info = {"epochs": epochs, "ae_seconds": ae_seconds, "budget_clock": BUDGET_CLOCK, **gan_info,
-            "seconds": time.perf_counter() - t_all, "gan_fraction": gan_fraction,
+    info = {"epochs": epochs, "ae_seconds": ae_seconds, "ae_cpu_seconds": ae_cpu_seconds,
+            "budget": asdict(budget), **gan_info, "seconds": time.perf_counter() - t_all,
             "train_bce": loss, "train_iou": float(iou.mean()), "shapes": int(len(vols)),
             "seed": seed, "latent_model": latent_model}
     return model, info

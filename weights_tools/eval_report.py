@@ -418,9 +418,15 @@ def render_section(category: str, r: dict) -> str:
                       f"on its frozen training latents, {ae['gan_steps']} generator steps "
                       f"({ae['gan_seconds']:.0f} s)" if "gan_steps" in ae else
                       "with a Gaussian latent model (not IM-NET's latent GAN)")
-            clock = (f"; budget {ae['budget_seconds']:g} s of {ae['budget_clock']}, so a loaded "
-                     "machine does not shorten it" if "budget_clock" in ae else
-                     f"; budget {ae.get('budget_seconds', 0):g} s of wall-clock time")
+            if "budget" in ae:  # fixed work (session 53 on)
+                cpu = ae.get("ae_cpu_seconds", 0) + ae.get("gan_cpu_seconds", 0)
+                clock = (f"; budget fixed work (those epochs and steps), whatever the "
+                         f"machine's speed or load ({cpu:.0f} s of one core's CPU time here)")
+            elif "budget_clock" in ae:
+                clock = (f"; budget {ae['budget_seconds']:g} s of {ae['budget_clock']}, so a "
+                         "loaded machine does not shorten it")
+            else:
+                clock = f"; budget {ae.get('budget_seconds', 0):g} s of wall-clock time"
             L += ["", f"Whole-shape baseline: 32^3 voxel AE trained {ae['epochs']} epochs "
                   f"({ae.get('ae_seconds', ae['seconds']):.0f} s, train IoU "
                   f"{ae['train_iou']:.2f}), {latent}{clock}; retrieval: nearest training "

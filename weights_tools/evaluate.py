@@ -81,9 +81,7 @@ MAX_OVERLAP = 0.10          # positioning: at most 10 % of the part's volume ins
 BOX_TOLERANCE = 1.0 / GRID  # positioning: one shape voxel outside [-0.5, 0.5]^3 is tolerated
 MISPLACED_T = 0.05          # placement check: translation error > 5 % of the shape extent (1)
 MISPLACED_S = 0.15          # placement check: scale error > 15 %
-# The whole-shape baseline's budget: 6 CPU minutes on one core, what 3 minutes on both of this
-# machine's cores gave it before the budget counted CPU time (see baselines.BUDGET_CLOCK).
-BASELINE_SECONDS = 360.0
+BASELINE_BUDGET = B.ShapeAEBudget()  # the whole-shape baseline's training: fixed work
 DEFAULT_SECTIONS = "diversity,synthesis,placement"
 PQ_FAILS = ("pq_detached", "pq_overlap", "pq_outside")
 KD_WORKERS = 2              # threads per KD-tree query for the 2048-point COV/MMD matrix
@@ -785,13 +783,18 @@ def baseline_dir(category: str, root: Path = Path("runs")) -> Path:
     return root / category / "baselines"
 
 
-def get_shape_ae(ds, category: str, retrain: bool, seconds: float, directory: Path | None = None
-                 ) -> tuple[B.ShapeAE, dict, bool]:
+def baseline_budget(args) -> B.ShapeAEBudget:
+    return B.ShapeAEBudget(args.baseline_epochs, args.baseline_gan_steps)
+
+
+def get_shape_ae(ds, category: str, retrain: bool, budget: B.ShapeAEBudget = BASELINE_BUDGET,
+                 directory: Path | None = None) -> tuple[B.ShapeAE, dict, bool]:
     """The whole-shape baseline: ``(model, training info, trained_now)``.
 
     Training is a training step, not evaluation (our own models are not trained by this
-    command either): a cached baseline trained on this dataset (same hash) with the same CPU
-    budget is reused; otherwise, or with ``retrain``, it is trained and cached."""
+    command either): a cached baseline trained on this dataset (same hash) with the same
+    budget is reused; otherwise (caches from before the budget counted work included), or
+    with ``retrain``, it is trained and cached."""
     d = directory or baseline_dir(category)
     want = ds.meta.get("hash")
     if not retrain:
@@ -800,13 +803,13 @@ def get_shape_ae(ds, category: str, retrain: bool, seconds: float, directory: Pa
         except engine_weights.WeightsError as exc:
             log(f"no usable cached whole-shape baseline ({exc})")
         else:
-            if (info.get("dataset_hash") == want and info.get("budget_seconds") == seconds
-                    and info.get("budget_clock") == B.BUDGET_CLOCK):
+            if (info.get("dataset_hash") == want
+                    and info.get("budget") == dataclasses.asdict(budget)):
                 return model, info, False
             log("the cached whole-shape baseline was trained on other data or budget")
-    log(f"training the whole-shape AE baseline for {seconds:.0f} s")
-    model, info = B.train_shape_ae(ds, seconds, log=log)
-    info = {**info, "dataset_hash": want, "budget_seconds": seconds}
+    log(f"training the whole-shape AE baseline: {budget.describe()}")
+    model, info = B.train_shape_ae(ds, budget, log=log)
+    info = {**info, "dataset_hash": want}
     B.save_baseline(d, "shape_ae", model, model.cfg, info)
     return model, info, True
 
@@ -1005,7 +1008,7 @@ def run(args) -> dict:
         # and its time is reported apart from the evaluation's.
         t0 = time.perf_counter()
         st.baseline = get_shape_ae(ds, args.category, args.train_baselines,
-                                   args.baseline_seconds,
+                                   baseline_budget(args),
                                    Path(args.baseline_dir) if args.baseline_dir else None)
         if st.baseline[2]:
             st.lap("baseline_training", t0)
@@ -1252,8 +1255,10 @@ def command_line(args) -> str:
         parts.append(f"--merge-into {args.merge_into}")
     if args.train_baselines:
         parts.append("--train-baselines")
-    if args.baseline_seconds != BASELINE_SECONDS:
-        parts.append(f"--baseline-seconds {args.baseline_seconds:g}")
+    if args.baseline_epochs != BASELINE_BUDGET.epochs:
+        parts.append(f"--baseline-epochs {args.baseline_epochs}")
+    if args.baseline_gan_steps != BASELINE_BUDGET.gan_steps:
+        parts.append(f"--baseline-gan-steps {args.baseline_gan_steps}")
     if getattr(args, "update_manifest", False):
         parts.append("--update-manifest")
     if args.report:
@@ -1278,9 +1283,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--train-baselines", action="store_true",
                    help="retrain the whole-shape baseline even when one trained on this dataset "
                    "with this budget is cached")
-    p.add_argument("--baseline-seconds", type=float, default=BASELINE_SECONDS,
-                   help="the whole-shape baseline's training budget, in CPU seconds of the one "
-                   "core it trains on (about wall-clock seconds on a free core)")
+    p.add_argument("--baseline-epochs", type=int, default=BASELINE_BUDGET.epochs,
+                   help="the whole-shape baseline's training budget: its autoencoder's epochs")
+    p.add_argument("--baseline-gan-steps", type=int, default=BASELINE_BUDGET.gan_steps,
+                   help="... and its latent GAN's generator steps")
     p.add_argument("--update-manifest", action="store_true",
                    help="write the models section's figures (when it runs) and the training "
                    "split's label frequencies into the bundle's manifest")
@@ -1351,6 +1357,7 @@ def main(argv: list[str]) -> int:
         return 2
     try:
         filter_config(args.filter)
+        baseline_budget(args)
     except ValueError as exc:
         print(f"evaluate: {exc}", file=sys.stderr)
         return 2
