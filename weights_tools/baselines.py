@@ -9,8 +9,8 @@
     whole shapes (union of the placed part grids, 2x2x2-pooled; a conv decoder, not IM-NET's
     implicit decoder) plus a latent GAN (``LatentGAN``, as IM-NET / Achlioptas et al.'s l-GAN):
     MLP generator and critic trained with WGAN-GP on the frozen AE's training-set latents, after
-    the AE. Its budget is fixed work (``ShapeAEBudget``: AE epochs, then generator steps), so
-    every machine trains the same model; the CPU time it took is recorded beside it. Samples are
+    the AE. Its budget is fixed work (``ShapeAEBudget``: AE epochs, then generator steps), so a
+    slow or loaded machine trains it as far as a free one; the CPU time it took is recorded. Samples are
     generated latents, decoded and meshed by marching cubes.
 (c) The training set itself is a reference row (no code here: evaluate samples training shapes).
 
@@ -169,8 +169,9 @@ class ShapeAEBudget:
     """The whole-shape baseline's training budget, as work rather than time. A budget of CPU
     seconds still moved with the machine: 360 s bought 145-161 AE epochs on one session's cores
     and 83-86 on another's (sessions 43 and 50), and the baseline's COV with them (airplane 40
-    against 19). The defaults are the better-trained of those runs: what 360 s of one free core
-    bought (about 250 s of AE epochs, then 110 s of generator steps)."""
+    against 19). The defaults are the better-trained of those runs, what 360 s bought session
+    43's free core (about 250 s of AE epochs, then 110 s of generator steps; session 53's
+    took 420-480 s for the epochs)."""
     epochs: int = 150
     gan_steps: int = 5000
 
