@@ -10,8 +10,8 @@
     implicit decoder) plus a latent GAN (``LatentGAN``, as IM-NET / Achlioptas et al.'s l-GAN):
     MLP generator and critic trained with WGAN-GP on the frozen AE's training-set latents, after
     the AE. Its budget is fixed work (``ShapeAEBudget``: AE epochs, then generator steps), so a
-    slow or loaded machine trains it as far as a free one; the CPU time it took is recorded. Samples are
-    generated latents, decoded and meshed by marching cubes.
+    slow or loaded machine trains it as far as a free one; the CPU time it took is recorded.
+    Samples are generated latents, decoded and meshed by marching cubes.
 (c) The training set itself is a reference row (no code here: evaluate samples training shapes).
 
 Baseline weights are cached under ``runs/<category>/baselines/`` as safetensors + a JSON record
