@@ -436,7 +436,8 @@ def test_cli_on_three_shapes(tmp_path):
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out), "--n", "3", "--psn", "cimle", "--psn", "cgan",
                  "--sections", "diversity,synthesis,placement,models",
-                 "--retrieval-pairs-per-shape", "2", "--baseline-epochs", "8", "--baseline-gan-steps", "40", "--workers", "2",
+                 "--retrieval-pairs-per-shape", "2", "--workers", "2",
+                 "--baseline-epochs", "8", "--baseline-gan-steps", "40",
                  "--train-baselines", "--baseline-dir", str(tmp_path / "baselines"),
                  "--synthesis-retries", "1", "--synthesis-choose", "2"])
     assert rc == 0
@@ -501,7 +502,8 @@ def test_cli_on_three_shapes(tmp_path):
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out1), "--n", "3", "--psn", "cimle", "--workers", "1",
                  "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
-                 "--baseline-epochs", "8", "--baseline-gan-steps", "40", "--baseline-dir", str(tmp_path / "baselines"),
+                 "--baseline-epochs", "8", "--baseline-gan-steps", "40",
+                 "--baseline-dir", str(tmp_path / "baselines"),
                  "--synthesis-seeds", "2", "--merge-into", str(out), "--synthesis-retries", "1",
                  "--synthesis-choose", "2", "--save-shapes", str(tmp_path / "shapes.npz")])
     assert rc == 0
@@ -584,7 +586,8 @@ def test_cli_on_three_shapes(tmp_path):
     rc = E.main(["--category", "chair", "--weights", str(bundle), "--data", str(data),
                  "--json", str(out2), "--n", "3", "--psn", "none", "--workers", "2",
                  "--sections", "diversity,synthesis", "--retrieval-pairs-per-shape", "2",
-                 "--baseline-epochs", "8", "--baseline-gan-steps", "40", "--baseline-dir", str(tmp_path / "baselines"),
+                 "--baseline-epochs", "8", "--baseline-gan-steps", "40",
+                 "--baseline-dir", str(tmp_path / "baselines"),
                  "--synthesis-pool", "2"])
     assert rc == 0
     r2 = json.loads(out2.read_text())
