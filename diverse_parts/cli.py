@@ -10,7 +10,8 @@ With ``--shard I/N`` only shapes k with k % N == I are made and the two run-wide
 ``shapes-I-of-N.blend`` / ``contact-I-of-N.png``. Shape k's seed depends only on (seed, k), so
 N shards together give the same per-shape files (identical .obj/.glb bytes) as one run, and
 their .blend files together hold the same collections with the same mesh data.
-A shape whose record lists files that all exist with the recorded hashes is skipped (resume);
+A shape whose record lists files that all exist with the recorded hashes, made with the same
+parameters and weights (the bundle's fingerprint), is skipped (resume);
 every file is written under a temporary name and renamed, so no partial file looks complete.
 
 reroll: for every assembly in the .blend (a collection with mesh objects directly in it; a
@@ -247,7 +248,10 @@ def generate(argv: list[str]) -> int:
     faulty: list[str] = []  # "chair_0003 (legs off the rest)"
 
     def params_of(k: int) -> dict:  # what a shape's files were made with (resume checks it)
+        # the weights too: a folder resumed after the bundle changed (an update of the add-on,
+        # another $DIVERSE_PARTS_WEIGHTS) is made again, not finished with other weights' shapes
         return {"category": args.category, "model": args.model, "seed": args.seed,
+                "weights": sess.fingerprint,
                 "k": k, "iterations": iterations, "resolution": args.resolution,
                 "retries": args.retries,
                 **({"choose_from": args.choose_from} if args.choose_from != 1 else {}),

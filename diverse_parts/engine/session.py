@@ -23,7 +23,7 @@ from .assembly import Assembly, AssemblyError, Frame, PartMesh
 from .contact import left_off
 from .pipeline import Models, Round, Suggestion
 from .selection import FilterConfig
-from .weights import WeightsError, load_bundle
+from .weights import WeightsError, bundle_fingerprint, load_bundle
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
 CATEGORIES = ("chair", "airplane", "guitar")
@@ -141,6 +141,7 @@ class Session:
         self.bundle = find_bundle(category, weights_dir)
         self.models, extra = load_models(self.bundle, device)
         self.manifest: dict = extra["manifest"]
+        self.fingerprint = bundle_fingerprint(self.manifest)  # which weights made its shapes
         self.prior = extra["prior"]
         self.filters = filters or FilterConfig()
         if not vary_placement:  # every candidate where the placement head says (no draws)

@@ -237,6 +237,14 @@ def write_manifest(directory: str | os.PathLike, info: dict) -> dict:
     return man
 
 
+def bundle_fingerprint(manifest: dict) -> str:
+    """16 hex digits naming a bundle's verified files (its manifest's sha256 table): the same
+    for the same weights and settings wherever they are installed, another when any file
+    changes (new weights, or a setting ``export --set`` changed)."""
+    table = json.dumps(manifest.get("files") or {}, sort_keys=True).encode()
+    return hashlib.sha256(table).hexdigest()[:16]
+
+
 def load_bundle(directory: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
     """Load every model of a bundle: ``{"modules": {name: nn.Module}, "manifest": dict}``.
 
