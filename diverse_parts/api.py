@@ -80,15 +80,13 @@ def shape_seed(seed: int, k: int) -> int:
 def synthesize_shape(sess: Session, k: int, model: str = "cimle", iterations: int | None = None,
                      seed: int = 0, resolution: int = 64, retries: int = 2,
                      choose_from: int = 1) -> SynthesizedShape:
-    """Shape k of a seeded batch: one initial part (a batch's start from distinct training
-    rows where the prior keeps them), then ``iterations`` automated rounds, each keeping one of
-    ``choose_from`` suggestions at random; grown again up to ``retries`` times while a part is
-    left off the rest."""
+    """Shape k of a seeded batch: one initial part, then ``iterations`` automated rounds, each
+    keeping one of ``choose_from`` suggestions at random; grown again up to ``retries`` times
+    while a part is left off the rest."""
     check_model(sess, model)
     its = typical_parts(sess) - 1 if iterations is None else int(iterations)
     return sess.synthesize(iterations=its, branching=1, seed=shape_seed(seed, k), model=model,
-                           resolution=resolution, retries=retries, choose_from=choose_from,
-                           batch=(int(seed), int(k)))[0]
+                           resolution=resolution, retries=retries, choose_from=choose_from)[0]
 
 
 # ---- shape collections ---------------------------------------------------------------------

@@ -114,7 +114,7 @@ def test_initial_parts_lie_in_the_shape_box_at_their_drawn_heights(category):
     se = Session(category)
     lab = se.labels[0]
     _, _, (s, t) = se.prior.sample_placed(6, torch.Generator().manual_seed(2),
-                                          se.labels.index(lab), batch=(2, 0))
+                                          se.labels.index(lab))
     parts = se.initial_parts(6, seed=2, label=lab)
     for p, si, ti in zip(parts, s, t):
         assert p.scale == pytest.approx(float(si))
@@ -363,78 +363,3 @@ def test_kernel_prior_draws_real_rows_and_their_placements_with_the_bandwidths_n
     for bad in ({"rows": -1}, {"rows": 2.5}, {"bandwidth": -0.1}, {"rows": True}):
         with pytest.raises(ValueError, match="non-negative"):
             PriorConfig(**bad)
-
-
-def test_a_batch_draws_its_kernel_rows_without_repeats_each_row_alike():
-    """``batch = (batch_seed, index)``: a batch's draws of a label take distinct training rows
-    (a seeded permutation, a fresh one once every row is used), while each draw's row stays
-    uniform over the label's rows. Drawn alone, 100 draws from 120 rows repeat rows; the
-    draws of a batch depend only on (batch_seed, index), however the batch is split."""
-    z, lab, s, t = toy(240)
-    lab = (torch.arange(240) % 2 == 0).long()  # two labels of 120 rows each
-    prior = LatentPrior(PriorConfig(latent_dim=6, num_labels=2, placement=True, rows=400,
-                                    components=4)).fit(z, lab, s, t)   # bandwidth 0: rows
-
-    def row_of(code, k):  # which of label k's kept rows a bandwidth-0 draw is
-        kept = prior.row_codes[k, :120].float() / 255.0
-        d = torch.cdist(code.double(), kept.double())
-        assert d.min(1).values.max() < 1e-6
-        return d.argmin(1)
-
-    alone = row_of(prior.sample(100, torch.Generator().manual_seed(0), 1)[0], 1)
-    assert len(torch.unique(alone)) < 100  # independent draws repeat rows
-    batch = row_of(prior.sample_placed(100, torch.Generator().manual_seed(0), 1,
-                                       batch=(7, 0))[0], 1)
-    assert len(torch.unique(batch)) == 100
-    # split into shapes of one draw each (as the evaluation and `generate` grow them): the same
-    one_by_one = torch.cat([row_of(prior.sample_placed(
-        1, torch.Generator().manual_seed(j), 1, batch=(7, j))[0], 1) for j in range(100)])
-    assert torch.equal(one_by_one, batch)
-    # past every row, a new permutation: draws 120..239 use each row once more
-    both = prior.batch_rows(torch.ones(240, dtype=torch.long), 7, 0)
-    assert torch.equal(both[:100], batch)
-    assert torch.equal(both[:120].sort().values, torch.arange(120))
-    assert torch.equal(both[120:].sort().values, torch.arange(120))
-    assert not torch.equal(both[:120], both[120:])
-    # labels mixed in one batch: each label's draws at the first 120 places are distinct
-    mixed = prior.batch_rows(torch.arange(120) % 2, 3, 0)
-    for k in (0, 1):
-        assert len(torch.unique(mixed[torch.arange(120) % 2 == k])) == 60
-    # each draw's row is uniform: draw 0 of 2400 batches hits every row about 20 times
-    first = torch.cat([prior.batch_rows(torch.ones(1, dtype=torch.long), b, 0)
-                       for b in range(2400)])
-    hits = torch.bincount(first, minlength=120)
-    assert hits.min() >= 5 and hits.max() <= 40
-    assert not torch.equal(prior.batch_rows(torch.ones(5, dtype=torch.long), 8, 0), batch[:5])
-    # a fitted-centre prior has no rows to keep apart: the batch changes nothing
-    plain = LatentPrior(PriorConfig(latent_dim=6, num_labels=2, placement=True)).fit(z, lab, s, t)
-    a = plain.sample_placed(8, torch.Generator().manual_seed(1), 0)
-    b = plain.sample_placed(8, torch.Generator().manual_seed(1), 0, batch=(3, 0))
-    assert torch.equal(a[0], b[0]) and torch.equal(a[2][1], b[2][1])
-
-
-def test_a_batch_of_shapes_starts_from_distinct_rows_of_the_shipped_kernel_prior():
-    """The guitar's kernel prior, its noise set to 0 so that a start is its row's own code: the
-    sidebar's starts of one call, and the initial parts of a seeded batch of shapes
-    (``api.synthesize_shape`` k = 0.., as `generate` and its shards grow them), take distinct
-    training rows, shape k's being ``batch_rows``' k-th."""
-    from diverse_parts import api
-    from diverse_parts.engine.session import Session
-
-    se = Session("guitar")
-    se.prior.config.bandwidth = 0.0
-    k = se.labels.index("body")
-    kept = se.prior.row_codes[k].float() / 255.0
-
-    def row_of(part) -> int:
-        d = (kept - torch.as_tensor(part.latent)).abs().max(1).values
-        assert float(d.min()) < 1e-6  # the start is a training row
-        return int(d.argmin())
-
-    starts = [row_of(p) for p in se.initial_parts(4, seed=5, label="body", resolution=32)]
-    assert starts == se.prior.batch_rows(torch.full((4,), k), 5, 0).tolist()
-    assert len(set(starts)) == 4
-    rows = [row_of(api.synthesize_shape(se, j, iterations=0, seed=3, resolution=32,
-                                        retries=0).parts[0]) for j in range(12)]
-    assert rows == se.prior.batch_rows(torch.full((12,), k), 3, 0).tolist()
-    assert len(set(rows)) == 12

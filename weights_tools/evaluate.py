@@ -425,13 +425,12 @@ def synth_shapes(session, ds, shapes: np.ndarray, psn: str,
     (``synthesis_start``). ``choose``: each round shows that many suggestions and keeps one at
     random (``Session.synthesize``'s ``choose_from``; 1 keeps the round's first pick)."""
     out: list[Synthesized | None] = []
-    for rank, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
-        k = int(rank) + int(offset)
+    for k, sh in zip(range(len(shapes)) if ranks is None else ranks, shapes):
+        k = int(k) + int(offset)
         n_parts = len(ds.parts_of_shape(int(sh)))
         try:
             leaf = session.synthesize(iterations=n_parts - 1, branching=1, seed=k, model=psn,
                                       retries=retries, choose_from=choose,
-                                      batch=(int(offset), int(rank)),
                                       start=synthesis_start(session, ds, k, start))[0]
         except AssemblyError:
             out.append(None)

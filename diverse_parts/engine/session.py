@@ -226,14 +226,10 @@ class Session:
     @torch.no_grad()
     def initial_parts(self, n: int = 4, seed: int = 0, label: str | None = None,
                       frame: Frame | None = None, resolution: int = 64,
-                      progress: pipeline.Progress | None = None,
-                      batch: tuple[int, int] | None = None) -> list[Suggestion]:
+                      progress: pipeline.Progress | None = None) -> list[Suggestion]:
         """Starting parts sampled from the learned latent space (per-label Gaussian prior), placed
         where the prior draws them (bundles whose prior models placement) or where the
-        geometry-only head puts them. A kernel prior starts the ``n`` parts from distinct
-        training rows (``LatentPrior.batch_rows``), so a sidebar's four starts are four real
-        parts' neighbours; ``batch = (batch_seed, index)`` makes them parts ``index``.. of a
-        larger batch, whose every part does (default ``(seed, 0)``: this call is the batch)."""
+        geometry-only head puts them."""
         pipeline.validate_n(n)
         if self.prior is None:
             raise WeightsError(f"{self.bundle}: the bundle has no latent prior for initial parts")
@@ -243,8 +239,7 @@ class Session:
         frame = frame or Frame((0.0, 0.0, 0.0), 1.0)
         gen = torch.Generator().manual_seed(int(seed))
         z, labels, placed, vol = self._draw_initial(
-            n, gen, None if label is None else self.labels.index(label),
-            (int(seed), 0) if batch is None else batch)
+            n, gen, None if label is None else self.labels.index(label))
         # a placement prior draws where the part sits; older bundles regress it from the part
         s, t = placed if placed is not None else self.models.localizer_geometry(vol)
         out = []
@@ -259,8 +254,7 @@ class Session:
                                   self.labels[int(labels[i])], 1.0, z[i].numpy().copy(), si, ti))
         return out
 
-    def _draw_initial(self, n: int, gen: torch.Generator, label: int | None,
-                      batch: tuple[int, int] | None = None
+    def _draw_initial(self, n: int, gen: torch.Generator, label: int | None
                       ) -> tuple[torch.Tensor, torch.Tensor, tuple | None, torch.Tensor]:
         """The prior's codes, labels, placements and 32^3 reconstructions; with the prior's
         ``redraw_unlike``, a code the part bank finds like no real part (judged on what it
@@ -269,7 +263,7 @@ class Session:
         bank, prior, ae = self.models.part_bank, self.prior, self.models.autoencoder
         nearest = None if bank is None else (
             lambda codes, lbs: bank.nearest(codes, lbs.numpy())[1])
-        z, labels, placed = prior.sample_placed(n, gen, label, nearest=nearest, batch=batch)
+        z, labels, placed = prior.sample_placed(n, gen, label, nearest=nearest)
         vol = torch.sigmoid(ae.decode(z))
         tries = int(getattr(prior.config, "redraw_unlike", 0))
         if bank is None or tries == 0:
@@ -296,8 +290,7 @@ class Session:
     def synthesize(self, iterations: int = 3, branching: int = 1, seed: int = 0,
                    model: str = "cimle", start_label: str | None = None,
                    resolution: int = 64, retries: int = 2, start: Suggestion | None = None,
-                   choose_from: int = 1, batch: tuple[int, int] | None = None
-                   ) -> list[SynthesizedShape]:
+                   choose_from: int = 1) -> list[SynthesizedShape]:
         """The paper's iterative loop with automated selection: one initial part, then
         ``iterations`` rounds; each shape so far grows into ``branching`` shapes per round
         (suggestions drawn farthest-point, so branches differ).
@@ -327,11 +320,7 @@ class Session:
         ``choose_from``: each round shows this many suggestions, as the sidebar does, and the
         automated selection keeps ``branching`` of them at random (the paper's randomized
         choice). 1, the default, keeps the round's first pick, an ordinary sample of the PSN;
-        more keeps one of a farthest-point spread.
-
-        ``batch = (batch_seed, index)``: this is shape ``index`` of a batch, whose initial
-        parts a kernel prior draws from distinct training rows (``initial_parts``); a regrowth
-        draws its row at random."""
+        more keeps one of a farthest-point spread."""
         if iterations < 0 or branching < 1:
             raise AssemblyError("iterations must be >= 0 and branching >= 1")
         if not isinstance(choose_from, int) or not 1 <= choose_from <= pipeline.MAX_N:
@@ -345,7 +334,7 @@ class Session:
                 # Once a whole shape is all a regrowth can add, it stops at its first fault.
                 got = self._grow(iterations, branching, seed, model, start_label, resolution,
                                  attempt, give_up=first is not None, start=start,
-                                 choose_from=choose_from, batch=None if attempt else batch)
+                                 choose_from=choose_from)
             except AssemblyError as exc:  # a growth that fails loses nothing: try the next
                 first_error = first_error or exc
                 continue
@@ -360,8 +349,8 @@ class Session:
 
     def _grow(self, iterations: int, branching: int, seed: int, model: str,
               start_label: str | None, resolution: int, attempt: int, give_up: bool = False,
-              start: Suggestion | None = None, choose_from: int = 1,
-              batch: tuple[int, int] | None = None) -> list[SynthesizedShape] | None:
+              start: Suggestion | None = None, choose_from: int = 1
+              ) -> list[SynthesizedShape] | None:
         """``synthesize``'s growth; ``attempt`` > 0 grows from a seed derived from ``seed``
         (attempt 0 is the seed itself, so shapes that grow whole do not change). ``give_up``:
         None as soon as an added part is off the rest or like no real part."""
@@ -369,7 +358,7 @@ class Session:
             seed = int(np.random.SeedSequence([seed, 7, attempt]).generate_state(1)[0])
         if start is None:
             start = self.initial_parts(1, seed, start_label or self.labels[0],
-                                       resolution=resolution, batch=batch)[0]
+                                       resolution=resolution)[0]
         freq = label_plan.frequency_of(self.manifest)
         plan = None if freq is None else label_plan.label_set(
             start.label, 1 + iterations, freq, np.random.default_rng([seed, 1]))

@@ -23,7 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -164,18 +163,14 @@ class LatentPrior(nn.Module):
 
     @torch.no_grad()
     def sample_placed(self, n: int, generator: torch.Generator, label: int | None = None,
-                      nearest: Nearest | None = None, batch: tuple[int, int] | None = None
+                      nearest: Nearest | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor, tuple | None]:
         """Latents, labels and, with ``placement``, their placements ``(s [n], t [n, 3])`` (else
         None). The temperature scales the code's noise only: the placement is drawn from its
         full conditional spread given the code (the Cholesky factor's lower rows).
 
         ``nearest(z [n, latent_dim], labels [n]) -> [n, latent_dim]``: the nearest real code of
-        each label, which ``bank_pull`` moves the drawn codes towards (ignored at 0).
-
-        ``batch = (batch_seed, index)``: these are draws ``index``, ``index + 1``... of a batch.
-        A kernel prior then draws around the rows ``batch_rows`` gives them, so a batch's draws
-        of a label start from distinct training rows; other priors ignore it."""
+        each label, which ``bank_pull`` moves the drawn codes towards (ignored at 0)."""
         c = self.config
         if label is None:
             labels = torch.multinomial(self.weight, n, replacement=True, generator=generator)
@@ -188,8 +183,7 @@ class LatentPrior(nn.Module):
             eps[:, :c.latent_dim] *= c.temperature
         offset = torch.zeros(n, c.dim)
         if self.centred:
-            pick = (self.batch_rows(labels, *batch) if batch is not None and c.rows > 0 else
-                    torch.multinomial(self.centre_weight[labels], 1, generator=generator)[:, 0])
+            pick = torch.multinomial(self.centre_weight[labels], 1, generator=generator)[:, 0]
             offset = (self.kernel_row(labels, pick) - self.mean[labels] if c.rows > 0
                       else self.centres[labels, pick])
         chol = self.chol[labels]
@@ -207,24 +201,6 @@ class LatentPrior(nn.Module):
         # average (their real heights sit outside that cube), and the wings and tails the PSNs
         # grow on a lifted body lean to one family.
         return z, labels, (s, x[:, c.latent_dim + 1:])
-
-    def batch_rows(self, labels: torch.Tensor, batch_seed: int, index: int) -> torch.Tensor:
-        """[n] the kernel rows of draws ``index``.. ``index + n - 1`` of the batch seeded
-        ``batch_seed``: draw i of label k takes row i of a seeded permutation of k's rows (a
-        fresh permutation every len(rows) places), so each draw's row is uniform over the
-        label's rows, as ``sample_placed`` draws it alone, but no two draws of a label at the
-        batch's first len(rows) places share one. Drawn independently, 100 draws from 400 rows
-        share a row about 11 times, and 100 training shapes drawn with repeats cover 3.6-4
-        points fewer test shapes than 100 distinct ones (session 54)."""
-        out = torch.empty(len(labels), dtype=torch.long)
-        for i, k in enumerate(labels.tolist()):
-            rows = torch.nonzero(self.centre_weight[k] > 0)[:, 0]
-            cycle, at = divmod(int(index) + i, len(rows))
-            seed = int(np.random.SeedSequence([int(batch_seed) & 0xFFFFFFFF, k, cycle])
-                       .generate_state(1)[0])
-            out[i] = rows[torch.randperm(len(rows), generator=torch.Generator().manual_seed(seed))
-                          [at]]
-        return out
 
     def _pulled(self, eps: torch.Tensor, centre: torch.Tensor, chol: torch.Tensor,
                 labels: torch.Tensor, nearest: Nearest) -> torch.Tensor:
