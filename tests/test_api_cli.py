@@ -117,7 +117,7 @@ def test_a_rerun_choosing_among_more_suggestions_makes_the_shapes_again(runs, tm
         assert "choose_from" not in json.loads((one / f"chair_000{k}.json").read_text())["params"]
 
 
-def test_a_rerun_on_other_weights_makes_the_shapes_again(runs, tmp_path, capsys):
+def test_a_rerun_on_other_weights_makes_the_shapes_again(runs, tmp_path, capsys, monkeypatch):
     """A shape's record names the weights that made it (the bundle's fingerprint), so a folder
     resumed after the bundle changed (here one setting, by ``export --set``) is made again
     rather than finished with the old weights' shapes; on the same weights it resumes."""
@@ -131,8 +131,7 @@ def test_a_rerun_on_other_weights_makes_the_shapes_again(runs, tmp_path, capsys)
     assert export.main(["--out", str(bundle), "--set", "psn_cimle.bank_pull=0.3"]) == 0
     again = tmp_path / "again"
     shutil.copytree(one, again)
-    old = os.environ.get(jobs.WEIGHTS_ENV)
-    os.environ[jobs.WEIGHTS_ENV] = str(bundle.parent)
+    monkeypatch.setenv(jobs.WEIGHTS_ENV, str(bundle.parent))  # restored after the test
     jobs.clear_sessions()
     try:
         capsys.readouterr()
@@ -140,10 +139,7 @@ def test_a_rerun_on_other_weights_makes_the_shapes_again(runs, tmp_path, capsys)
             assert dp_main(["generate", *SMALL, "--out", str(again)]) == 0
             assert f"{made} shapes made, {done} already complete" in capsys.readouterr().out
     finally:
-        os.environ.pop(jobs.WEIGHTS_ENV)
-        if old is not None:
-            os.environ[jobs.WEIGHTS_ENV] = old
-        jobs.clear_sessions()
+        jobs.clear_sessions()  # later tests load the weights they expect
     for k in range(2):
         new, first = (json.loads((d / f"chair_000{k}.json").read_text())["params"]
                       for d in (again, one))
