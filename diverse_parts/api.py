@@ -51,11 +51,19 @@ class DiversePartsError(RuntimeError):
 
 # ---- sessions ------------------------------------------------------------------------------
 
-def session(category: str) -> Session:
-    """The cached engine session of a category (weights loaded once per process)."""
+def session(category: str, snap: bool | None = None,
+            vary_placement: bool | None = None) -> Session:
+    """The cached engine session of a category (weights loaded once per process). ``snap`` and
+    ``vary_placement`` override the add-on's preferences (None: the preference, or the default
+    where the add-on has none, as in the ``bpy`` module)."""
     if category not in CATEGORIES:
         raise CategoryError(f"unknown category {category!r}; categories: {', '.join(CATEGORIES)}")
-    return jobs.get_session(category, **session_options())
+    opts = session_options()
+    if snap is not None:
+        opts["snap"] = bool(snap)
+    if vary_placement is not None:
+        opts["vary_placement"] = bool(vary_placement)
+    return jobs.get_session(category, **opts)
 
 
 def check_model(sess: Session, model: str) -> None:
@@ -146,7 +154,8 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
                     iterations: int | None = None, seed: int = 0,
                     collection: bpy.types.Collection | str | None = None,
                     resolution: int = 64, retries: int = 2, choose_from: int = 1,
-                    pool: int = 1) -> list[bpy.types.Collection]:
+                    pool: int = 1, snap: bool | None = None,
+                    vary_placement: bool | None = None) -> list[bpy.types.Collection]:
     """Automated iterative synthesis (``Session.synthesize``): ``count`` shapes, each a new
     collection ``<category>_<k>`` (k = 0..count-1) inside ``collection`` (default: the
     scene's), with one mesh object per part named ``<collection>_<label>`` and coloured by label.
@@ -164,6 +173,8 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
     ``pool``: grow ``count * pool`` shapes (shape j from (seed, j)) and keep the ``count`` that
     differ most from each other (``pool_shapes``): a batch without near-duplicates. 1, the
     default, keeps every shape grown.
+    ``snap``, ``vary_placement``: the add-on's Snap Into Contact and Vary Placement for these
+    shapes (None: its preferences, on where it has none; see ``session``).
     """
     if not isinstance(count, int) or count < 1:
         raise DiversePartsError(f"count must be a positive integer, got {count!r}")
@@ -173,7 +184,7 @@ def generate_shapes(category: str, model: str = "cimle", count: int = 1,
         raise DiversePartsError(f"choose_from must be an integer from 1 to {MAX_N}, "
                                 f"got {choose_from!r}")
     check_pool(pool)
-    sess = session(category)
+    sess = session(category, snap, vary_placement)
     check_model(sess, model)
     parent = _parent_collection(collection)  # before growing: a bad name loses no work
     grown = [synthesize_shape(sess, j, model, iterations, seed, resolution, retries,

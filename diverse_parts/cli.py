@@ -145,6 +145,13 @@ def _generate_parser() -> argparse.ArgumentParser:
                    help="grow F x --count shapes and keep the --count that differ most from "
                         "each other, among those grown whole: a batch without near-duplicates "
                         "(default 1: keep every shape grown; more cannot be split with --shard)")
+    p.add_argument("--no-snap", dest="snap", action="store_const", const=False, default=None,
+                   help="leave each part where the model put it, not snapped into contact "
+                        "(default: the add-on's Snap Into Contact preference, on)")
+    p.add_argument("--fixed-placement", dest="vary_placement", action="store_const",
+                   const=False, default=None,
+                   help="every part where the placement head says, with no placement draws "
+                        "(default: the add-on's Vary Placement preference, on)")
     p.add_argument("--shard", default=None, help="I/N: only shapes k with k %% N == I")
     p.add_argument("--out", required=True, type=Path)
     return p
@@ -237,7 +244,8 @@ def generate(argv: list[str]) -> int:
 
     from . import api
 
-    sess = api.session(args.category)            # unknown category / no weights: raises
+    # unknown category / no weights: raises; None options read the add-on's preferences
+    sess = api.session(args.category, args.snap, args.vary_placement)
     api.check_model(sess, args.model)
     out = writable_dir(args.out)
     iterations = api.typical_parts(sess) - 1 if args.iterations is None else args.iterations
@@ -248,10 +256,11 @@ def generate(argv: list[str]) -> int:
     faulty: list[str] = []  # "chair_0003 (legs off the rest)"
 
     def params_of(k: int) -> dict:  # what a shape's files were made with (resume checks it)
-        # the weights too: a folder resumed after the bundle changed (an update of the add-on,
-        # another $DIVERSE_PARTS_WEIGHTS) is made again, not finished with other weights' shapes
+        # the weights and the session's options too: a folder resumed after the bundle changed
+        # (an update of the add-on, another $DIVERSE_PARTS_WEIGHTS) or with snap or placement
+        # draws switched is made again, not finished with other shapes
         return {"category": args.category, "model": args.model, "seed": args.seed,
-                "weights": sess.fingerprint,
+                "weights": sess.fingerprint, **sess.shape_options(),  # snap, placement draws
                 "k": k, "iterations": iterations, "resolution": args.resolution,
                 "retries": args.retries,
                 **({"choose_from": args.choose_from} if args.choose_from != 1 else {}),

@@ -147,6 +147,28 @@ def test_a_rerun_on_other_weights_makes_the_shapes_again(runs, tmp_path, capsys,
         assert {**new, "weights": None} == {**first, "weights": None}
 
 
+def test_a_rerun_without_the_snap_makes_the_shapes_again(runs, tmp_path, capsys):
+    """``--no-snap`` (a session option, the add-on's Snap Into Contact preference) is part of a
+    shape's record, so a folder made with the snap is made again, and then resumes. Placement
+    draws switched off change nothing for the chair, whose bundle has none, so its record and
+    the folder stay as they were."""
+    import shutil
+
+    one, _ = runs
+    again = tmp_path / "again"
+    shutil.copytree(one, again)
+    capsys.readouterr()
+    for flags, made, done in ((["--fixed-placement"], 0, 2), (["--no-snap"], 2, 0),
+                              (["--no-snap"], 0, 2)):
+        assert dp_main(["generate", *SMALL, *flags, "--out", str(again)]) == 0
+        assert f"{made} shapes made, {done} already complete" in capsys.readouterr().out
+    for k in range(2):
+        new, first = (json.loads((d / f"chair_000{k}.json").read_text())["params"]
+                      for d in (again, one))
+        assert new.pop("filters") == {"snap_voxels": 0.0} and new == first
+    assert api.session("chair").shape_options() == {}  # the default session is untouched
+
+
 def test_a_pooled_batch_keeps_the_spread_of_the_shapes_grown_and_resumes(runs, tmp_path,
                                                                            capsys):
     """``--pool 2``: 4 shapes grown from (seed, j), the 2 kept that differ most (engine/spread),

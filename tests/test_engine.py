@@ -315,6 +315,8 @@ def test_rounds_draw_placements_with_the_shipped_sampler(session):
     assert all(np.array_equal(x.verts, y.verts) for x, y in zip(r1.suggestions, r2.suggestions))
     fixed = Session("airplane", vary_placement=False)
     assert fixed.models.placement_sampler is None
+    # what a `generate` record names: the switch, since the bundle has draws to switch off
+    assert plane.shape_options() == {} and fixed.shape_options() == {"vary_placement": False}
     r3 = fixed.suggest(Assembly([fuselage()]), n=2, model="cimle", seed=2)
     assert any(not np.allclose(x.translation, y.translation)
                for x, y in zip(r1.suggestions, r3.suggestions))

@@ -11,7 +11,7 @@ The one engine API used by the Blender panel, headless scripts and the evaluatio
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Sequence
 
@@ -144,8 +144,22 @@ class Session:
         self.fingerprint = bundle_fingerprint(self.manifest)  # which weights made its shapes
         self.prior = extra["prior"]
         self.filters = filters or FilterConfig()
+        self.vary_placement = bool(vary_placement)
+        # placement draws switched off change shapes only where the bundle ships a sampler
+        self._fixed_placement = not vary_placement and self.models.placement_sampler is not None
         if not vary_placement:  # every candidate where the placement head says (no draws)
             self.models.placement_sampler = None
+
+    def shape_options(self) -> dict:
+        """The session's settings besides its weights that change the shapes it makes, those
+        not at their defaults only (so a record made at the defaults reads the same as before):
+        e.g. ``{"filters": {"snap_voxels": 0.0}, "vary_placement": False}`` (the latter only
+        where the bundle has placement draws to switch off)."""
+        default = FilterConfig()
+        changed = {f.name: getattr(self.filters, f.name) for f in fields(default)
+                   if getattr(self.filters, f.name) != getattr(default, f.name)}
+        return {**({"filters": changed} if changed else {}),
+                **({"vary_placement": False} if self._fixed_placement else {})}
 
     @property
     def labels(self) -> tuple[str, ...]:
