@@ -64,6 +64,19 @@ def test_round_trip_exact(tmp_path):
     assert single.cfg.assembly_aware
 
 
+def test_saving_the_same_weights_gives_the_same_bytes(tmp_path):
+    """A module saved again writes the same file, so a re-exported bundle keeps its sha256
+    table and fingerprint (with two metadata keys, safetensors wrote them in either order)."""
+    torch.manual_seed(0)
+    cfg = ImplicitConfig(latent_dim=16, hidden=(16, 8))
+    dec = ImplicitDecoder(cfg)
+    files = set()
+    for i in range(12):
+        files.add(weights.save_module(tmp_path / str(i), "decoder", dec, cfg)["sha256"])
+        files.add((tmp_path / str(i) / "decoder.safetensors").read_bytes())
+    assert len(files) == 2  # one hash, one content
+
+
 def test_tampered_file_refused(tmp_path):
     _bundle(tmp_path)
     f = tmp_path / "decoder.safetensors"

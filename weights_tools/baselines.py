@@ -35,7 +35,7 @@ from safetensors.torch import load_file, save_file
 
 from diverse_parts.engine.meshing import MeshingError, grid_to_mesh
 from diverse_parts.engine.models.pcn import prepare_volume
-from diverse_parts.engine.weights import WeightsError, sha256_file
+from diverse_parts.engine.weights import WeightsError, sha256_file, st_metadata
 
 from .pairs import assembly_volumes, make_pairs
 
@@ -368,7 +368,7 @@ def save_baseline(directory: Path, name: str, model: nn.Module, cfg, info: dict)
     directory.mkdir(parents=True, exist_ok=True)
     st = directory / f"{name}.safetensors"
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(tensors, str(st), metadata={"name": name, "format": "pt"})
+    save_file(tensors, str(st), metadata=st_metadata(name))
     rec = {"class": type(model).__name__, "config": cfg.to_dict(), "sha256": sha256_file(st),
            "extra": info}
     tmp = directory / f"{name}.json.tmp"

@@ -66,6 +66,13 @@ def _write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def st_metadata(name: str) -> dict:
+    """The metadata written into a ``.safetensors`` file: one key, because safetensors writes
+    its metadata map in a random order (a Rust HashMap), so two keys gave the same weights
+    different bytes, and a bundle another fingerprint, from one save to the next."""
+    return {"name": name}
+
+
 def save_module(directory: str | os.PathLike, name: str, module: nn.Module, config: Any,
                 extra: dict | None = None) -> dict:
     """Write ``<name>.safetensors`` (fp16) and ``<name>.json``; returns the JSON record.
@@ -81,7 +88,7 @@ def save_module(directory: str | os.PathLike, name: str, module: nn.Module, conf
         tensors[k] = (v.to(torch.float16) if v.is_floating_point() else v).contiguous()
     st = d / f"{name}.safetensors"
     tmp = d / f"{name}.safetensors.tmp"
-    save_file(tensors, str(tmp), metadata={"name": name, "format": "pt"})
+    save_file(tensors, str(tmp), metadata=st_metadata(name))
     os.replace(tmp, st)
     rec = {
         "module": _engine_relative(type(module)),
@@ -208,7 +215,7 @@ def copy_verified(src: str | os.PathLike, dst: str | os.PathLike, name: str,
     st = dst / f"{name}.safetensors"
     tmp = dst / f"{name}.safetensors.tmp"
     save_file({k: v for k, v in tensors.items() if k not in drop}, str(tmp),
-              metadata={"name": name, "format": "pt"})
+              metadata=st_metadata(name))
     os.replace(tmp, st)
     rec = _read_json(src / f"{name}.json")
     rec["sha256"] = sha256_file(st)
