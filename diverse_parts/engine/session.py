@@ -241,7 +241,8 @@ class Session:
     def initial_parts(self, n: int = 4, seed: int = 0, label: str | None = None,
                       frame: Frame | None = None, resolution: int = 64,
                       progress: pipeline.Progress | None = None) -> list[Suggestion]:
-        """Starting parts sampled from the learned latent space (per-label Gaussian prior), placed
+        """Starting parts sampled from the bundle's prior per label (a Gaussian, a mixture, or
+        a kernel around the training parts' own codes and placements, ``LatentPrior``), placed
         where the prior draws them (bundles whose prior models placement) or where the
         geometry-only head puts them."""
         pipeline.validate_n(n)
