@@ -284,11 +284,11 @@ def test_api_suggest_and_adopt(runs):
 
 
 def test_generate_says_which_shapes_may_look_wrong(tmp_path, capsys):
-    """Shape 0 of seed 15 (chair MDN, 3 rounds) is left with its legs off the seat when grown
+    """Shape 0 of seed 0 (chair MDN, 3 rounds) is left with its legs off the seat when grown
     once: generate says so in its summary, the shape's record and its collection, and a resumed
     run says it again from the record; grown again (the default), the shape is whole."""
     args = ["generate", "--category", "chair", "--count", "1", "--iterations", "3",
-            "--seed", "15", "--model", "mdn"]
+            "--seed", "0", "--model", "mdn"]
     once = tmp_path / "once"
     capsys.readouterr()
     assert dp_main([*args, "--retries", "0", "--out", str(once)]) == 0
@@ -304,7 +304,7 @@ def test_generate_says_which_shapes_may_look_wrong(tmp_path, capsys):
     assert "may look wrong" not in capsys.readouterr().out
     assert json.loads((regrown / "chair_0000.json").read_text())["faults"] == []
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    coll = api.generate_shapes("chair", count=1, iterations=3, seed=15, model="mdn",
+    coll = api.generate_shapes("chair", count=1, iterations=3, seed=0, model="mdn",
                                retries=0)[0]
     assert coll["dp_faults"] == "legs off the rest"
 

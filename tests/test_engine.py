@@ -147,7 +147,8 @@ def test_initial_parts_like_no_real_part_are_drawn_again_with_the_priors_redraw(
     """With the prior's ``redraw_unlike``, an initial part the part bank finds like no real
     part of its label (judged on its reconstruction, as candidates are) is drawn again: every
     part then passes, labels stay as asked, and the parts that passed at once are kept as they
-    were. Without it (the shipped chair), about a third of drawn seats are unlike any real one."""
+    were. The shipped chair's kernel prior (bandwidth 0.25) draws seats like real ones; widened
+    to bandwidth 2, some of its draws are unlike any real seat, and those are redrawn."""
     import dataclasses
 
     from diverse_parts.engine import pipeline
@@ -163,11 +164,14 @@ def test_initial_parts_like_no_real_part_are_drawn_again_with_the_priors_redraw(
 
     old = prior.config
     try:
+        _, ok_shipped = draw()
+        prior.config = dataclasses.replace(old, bandwidth=2.0)
         drawn, ok_drawn = draw()
-        prior.config = dataclasses.replace(old, redraw_unlike=8)
+        prior.config = dataclasses.replace(old, bandwidth=2.0, redraw_unlike=8)
         redrawn, ok_redrawn = draw()
     finally:
         prior.config = old
+    assert ok_shipped.all()
     assert 0 < (~ok_drawn).sum() < 8 and ok_redrawn.all()
     assert all(p.label == "seat" for p in redrawn)
     for a, b, ok in zip(drawn, redrawn, ok_drawn):
@@ -177,17 +181,17 @@ def test_initial_parts_like_no_real_part_are_drawn_again_with_the_priors_redraw(
 
 
 def test_a_shape_left_with_a_part_off_is_grown_again(session):
-    """The 98th chair of a seed-0 batch (cIMLE with its legs pulled 0.75 of the way to real
-    ones; found by searching the batch's seeds, as the shipped model grows few such chairs):
-    its first growth leaves the legs off the rest, and its arms smaller than any real arms.
-    Synthesis grows the shape again from a derived seed and hands back a whole chair; asked for
-    no retries, it hands back the broken one."""
+    """The 100th chair of a seed-0 batch (cIMLE with its legs pulled 0.75 of the way to real
+    ones, from the kernel prior's start; found by searching the batch's seeds, as the shipped
+    model grows few such chairs): its first growth leaves the legs off the rest. Synthesis
+    grows the shape again from a derived seed and hands back a whole chair; asked for no
+    retries, it hands back the broken one."""
     from diverse_parts.api import shape_seed
 
-    seed = shape_seed(0, 97)
+    seed = shape_seed(0, 99)
     broken = session.synthesize(iterations=3, seed=seed, model="cimle", retries=0)[0]
     assert broken.attempt == 0 and broken.parts_off() == ["legs"]
-    assert broken.faults() == ["legs off the rest", "arms smaller than any real one"]
+    assert broken.faults() == ["legs off the rest"]
     whole = session.synthesize(iterations=3, seed=seed, model="cimle")[0]
     assert whole.attempt >= 1 and whole.parts_off() == [] and whole.faults() == []
     assert {p.label for p in whole.parts} >= {"seat", "back", "legs"}

@@ -250,10 +250,11 @@ def test_bank_stage_builds_from_a_runs_pcn_and_joins_a_bundle(tmp_path):
 
 
 def test_a_mesh_smaller_than_any_real_part_is_held_back_and_says_so():
-    """Session 49: the evaluation's chair of seed 61 stood on a bare pole 0.04 wide (real legs
-    are 0.19 or more): its legs' voxel reconstruction kept a star base the implicit field
-    dropped, so the code passed the bank. The bank's floors judge the mesh and hold such legs
-    back; a round shows one only when too few others mesh, and says why."""
+    """Session 49: an evaluation chair stood on a bare pole 0.04 wide (real legs are 0.19 or
+    more): its legs' voxel reconstruction kept a star base the implicit field dropped, so the
+    code passed the bank. The bank's floors judge the mesh and hold such legs back; a round
+    shows one only when too few others mesh, and says why. (The chair of seed 10 grows such a
+    pole from the shipped kernel prior's start; it was seed 61 under the earlier Gaussian.)"""
     from diverse_parts.engine.assembly import Assembly, Frame
     from diverse_parts.engine.session import Session
 
@@ -263,7 +264,7 @@ def test_a_mesh_smaller_than_any_real_part_is_held_back_and_says_so():
     assert len(floors[legs]) == 3 and min(floors[legs]) > 0.05
 
     def grown_legs():
-        shape = s.synthesize(iterations=2, branching=1, seed=61, model="cddpm", retries=0)[0]
+        shape = s.synthesize(iterations=2, branching=1, seed=10, model="cddpm", retries=0)[0]
         part = next(p for p in shape.parts if p.label == "legs")
         return shape, part, part.verts.max(0) - part.verts.min(0)  # unit frame: shape units
 
