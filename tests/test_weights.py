@@ -70,11 +70,11 @@ def test_saving_the_same_weights_gives_the_same_bytes(tmp_path):
     torch.manual_seed(0)
     cfg = ImplicitConfig(latent_dim=16, hidden=(16, 8))
     dec = ImplicitDecoder(cfg)
-    files = set()
+    hashes, contents = set(), set()
     for i in range(12):
-        files.add(weights.save_module(tmp_path / str(i), "decoder", dec, cfg)["sha256"])
-        files.add((tmp_path / str(i) / "decoder.safetensors").read_bytes())
-    assert len(files) == 2  # one hash, one content
+        hashes.add(weights.save_module(tmp_path / str(i), "decoder", dec, cfg)["sha256"])
+        contents.add((tmp_path / str(i) / "decoder.safetensors").read_bytes())
+    assert len(hashes) == 1 and len(contents) == 1
 
 
 def test_tampered_file_refused(tmp_path):
