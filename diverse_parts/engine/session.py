@@ -144,7 +144,6 @@ class Session:
         self.fingerprint = bundle_fingerprint(self.manifest)  # which weights made its shapes
         self.prior = extra["prior"]
         self.filters = filters or FilterConfig()
-        self.vary_placement = bool(vary_placement)
         # placement draws switched off change shapes only where the bundle ships a sampler
         self._fixed_placement = not vary_placement and self.models.placement_sampler is not None
         if not vary_placement:  # every candidate where the placement head says (no draws)
